@@ -1,0 +1,170 @@
+"""TSDF fusion of per-view metric depth with Open3D's tensor VoxelBlockGrid.
+
+Units: every length here (voxel size, truncation, depth_max) is in the depth
+maps' units: SfM units, or metres when the pipeline runs with a scale. COLMAP's
+units are arbitrary, so the defaults come from the scene's SfM depth statistics
+(:func:`fusion_params_from_stats`), never from Open3D's metric defaults.
+
+Frames: ``cam_from_world`` (3, 4) maps world to camera (COLMAP convention);
+intrinsics ``K`` follow COLMAP's pixel convention (centre of the top-left pixel at
+(0.5, 0.5)) and are shifted by half a pixel for Open3D, whose pixel centres are
+at integers.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class FusionParams:
+    """TSDF settings, lengths in scene units.
+
+    Attributes
+    ----------
+    voxel_size : edge of one voxel.
+    trunc_voxels : truncation distance in voxels (SDF truncation = trunc_voxels * voxel_size).
+    depth_max : depths beyond this are not integrated.
+    weight_threshold : minimum accumulated weight (about the number of views that saw
+        a surface) for a surface to be extracted.
+    block_resolution : voxels per block edge.
+    """
+
+    voxel_size: float
+    trunc_voxels: float = 4.0
+    depth_max: float = 1e9
+    weight_threshold: float = 2.0
+    block_resolution: int = 16
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_size", "trunc_voxels", "depth_max"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"fusion {name} must be a positive number, got {v}")
+            setattr(self, name, float(v))
+
+
+def fusion_params_from_stats(
+    stats: dict, *, scale: float = 1.0, voxel_size: Optional[float] = None,
+    depth_max: Optional[float] = None, weight_threshold: float = 2.0, pixels_per_voxel: float = 2.0,
+    max_voxels_per_axis: int = 768,
+) -> FusionParams:
+    """Choose TSDF settings from the SfM depth statistics.
+
+    The default voxel is the footprint of ``pixels_per_voxel`` pixels at the median
+    observation depth (median_depth / median_focal * pixels_per_voxel), enlarged if
+    the point extent would need more than ``max_voxels_per_axis`` voxels.
+
+    Parameters
+    ----------
+    stats : from :func:`sfm_densify.scene.scene_depth_statistics` (SfM units).
+    scale : output units per SfM unit (metres per SfM unit, or 1).
+    voxel_size, depth_max : overrides, in output units.
+    """
+    if voxel_size is None:
+        voxel_size = stats["median_depth"] / stats["median_focal"] * pixels_per_voxel
+        voxel_size = max(voxel_size, stats["extent"] / max_voxels_per_axis)
+        voxel_size *= scale
+    if depth_max is None:
+        depth_max = stats["p98_depth"] * 1.5 * scale
+    return FusionParams(voxel_size=float(voxel_size), depth_max=float(depth_max),
+                        weight_threshold=float(weight_threshold))
+
+
+def _device(device: str):
+    import open3d.core as o3c
+
+    if device == "auto":
+        device = "cuda" if o3c.cuda.is_available() else "cpu"
+    return o3c.Device("CUDA:0" if device == "cuda" else "CPU:0")
+
+
+class TSDFFusion:
+    """Accumulates depth maps into a TSDF; extracts a point cloud and a mesh.
+
+    Parameters
+    ----------
+    params : :class:`FusionParams` (scene units).
+    device : "cpu", "cuda" or "auto" (CUDA when Open3D has it).
+    """
+
+    def __init__(self, params: FusionParams, device: str = "auto"):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self.params = params
+        self.device = _device(device)
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=params.voxel_size,
+            block_resolution=params.block_resolution,
+            block_count=20000,
+            device=self.device,
+        )
+        self.n_integrated = 0
+
+    def integrate(self, depth: np.ndarray, color: Optional[np.ndarray], K: np.ndarray,
+                  cam_from_world: np.ndarray) -> None:
+        """Fuse one view.
+
+        Parameters
+        ----------
+        depth : (H, W) float32 camera z in scene units, 0 = no value.
+        color : (H, W, 3) uint8 RGB or None.
+        K : (3, 3) pinhole intrinsics, COLMAP pixel convention.
+        cam_from_world : (3, 4) world-to-camera pose, scene units.
+        """
+        import open3d as o3d
+        import open3d.core as o3c
+
+        depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
+        Ko = np.asarray(K, dtype=np.float64).copy()
+        Ko[0, 2] -= 0.5
+        Ko[1, 2] -= 0.5
+        intr = o3c.Tensor(Ko, o3c.float64)
+        ext = np.eye(4)
+        ext[:3, :] = cam_from_world
+        extr = o3c.Tensor(ext, o3c.float64)
+        d_img = o3d.t.geometry.Image(o3c.Tensor(depth).to(self.device))
+        p = self.params
+        blocks = self.grid.compute_unique_block_coordinates(
+            d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        if color is None:
+            self.grid.integrate(blocks, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        else:
+            c = np.ascontiguousarray(color, dtype=np.float32) / 255.0
+            c_img = o3d.t.geometry.Image(o3c.Tensor(c).to(self.device))
+            self.grid.integrate(blocks, d_img, c_img, intr, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        self.n_integrated += 1
+
+    def mesh(self, weight_threshold: Optional[float] = None):
+        """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex colours and normals."""
+        wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy()
+        mesh.compute_vertex_normals()
+        return mesh
+
+    def point_cloud(self, weight_threshold: Optional[float] = None, mesh=None):
+        """Surface points (legacy ``open3d.geometry.PointCloud``) with colours and normals.
+
+        The points are the TSDF's zero crossings, taken as the marching-cubes
+        vertices: ``VoxelBlockGrid.extract_point_cloud`` returns no point on the CPU
+        in Open3D 0.20 (seen here), and the vertices are the same crossings.
+        """
+        import open3d as o3d
+
+        mesh = self.mesh(weight_threshold) if mesh is None else mesh
+        pcd = o3d.geometry.PointCloud(mesh.vertices)
+        if mesh.has_vertex_colors():
+            pcd.colors = mesh.vertex_colors
+        if mesh.has_vertex_normals():
+            pcd.normals = mesh.vertex_normals
+        return pcd

@@ -1,0 +1,274 @@
+"""Scene reading: a COLMAP reconstruction, its images, and undistorted pinhole views.
+
+Frames and units
+----------------
+* World frame: the SfM model's frame, in SfM units (arbitrary scale).
+* ``cam_from_world`` (3, 4): x_cam = R @ x_world + t, COLMAP's convention
+  (camera looks down +z, x right, y down).
+* Pixels: COLMAP's convention, the centre of the top-left pixel is (0.5, 0.5).
+
+Every COLMAP camera model is accepted. Views whose camera is not a plain pinhole
+are undistorted to a PINHOLE camera chosen by ``pycolmap.undistort_camera``; the
+image is resampled through the original camera's own projection
+(``Camera.img_from_cam``), so any model COLMAP supports (radial, OpenCV, fisheye,
+...) goes through the same code.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+import pycolmap
+
+from .imageio import read_rgb
+
+logger = logging.getLogger(__name__)
+
+PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+_MODEL_FILES = ("cameras", "images", "points3D")
+
+
+class SceneError(ValueError):
+    """The input reconstruction or an image cannot be used; the message names the file."""
+
+
+@dataclass
+class View:
+    """One registered image, ready for densification.
+
+    Attributes
+    ----------
+    image_id : COLMAP image id.
+    name : COLMAP image name (relative path under the images folder, with extension).
+    camera : the original (possibly distorted) pycolmap camera.
+    undistorted_camera : PINHOLE pycolmap camera of the undistorted view.
+    K : (3, 3) float64 intrinsics of the undistorted view, pixels.
+    cam_from_world : (3, 4) float64 pose, world (SfM units) to camera.
+    """
+
+    image_id: int
+    name: str
+    camera: pycolmap.Camera
+    undistorted_camera: pycolmap.Camera
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    _maps: Optional[tuple] = field(default=None, repr=False)
+
+    @property
+    def width(self) -> int:
+        return int(self.undistorted_camera.width)
+
+    @property
+    def height(self) -> int:
+        return int(self.undistorted_camera.height)
+
+    @property
+    def needs_undistortion(self) -> bool:
+        return self.camera.model.name not in PINHOLE_MODELS
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in the world frame, SfM units."""
+        R, t = self.cam_from_world[:, :3], self.cam_from_world[:, 3]
+        return -R.T @ t
+
+
+def find_model_dir(sparse_dir: Path | str) -> Path:
+    """Return the folder that holds the COLMAP model files.
+
+    Accepts the model folder itself or a parent holding exactly one model in ``0/``
+    (COLMAP's ``sparse/`` layout). Raises :class:`SceneError` naming the folder.
+    """
+    sparse_dir = Path(sparse_dir)
+    if not sparse_dir.is_dir():
+        raise SceneError(f"{sparse_dir}: not a folder (expected a COLMAP model folder)")
+
+    def has_model(d: Path) -> bool:
+        return all((d / f"{n}.bin").is_file() for n in _MODEL_FILES) or all(
+            (d / f"{n}.txt").is_file() for n in _MODEL_FILES
+        )
+
+    if has_model(sparse_dir):
+        return sparse_dir
+    if has_model(sparse_dir / "0"):
+        logger.info("using the model in %s", sparse_dir / "0")
+        return sparse_dir / "0"
+    raise SceneError(
+        f"{sparse_dir}: not a COLMAP model (expected cameras, images and points3D as .bin or .txt)"
+    )
+
+
+def read_reconstruction(sparse_dir: Path | str) -> pycolmap.Reconstruction:
+    """Read a COLMAP model (binary or text) and drop 3D points with non-finite coordinates.
+
+    Parameters
+    ----------
+    sparse_dir : the model folder (or its parent ``sparse/`` holding ``0/``).
+
+    Returns
+    -------
+    pycolmap.Reconstruction in SfM units.
+    """
+    model_dir = find_model_dir(sparse_dir)
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # pycolmap raises RuntimeError/ValueError with C++ text
+        raise SceneError(f"{model_dir}: cannot read the COLMAP model ({exc})") from exc
+    if rec.num_reg_images() == 0:
+        raise SceneError(f"{model_dir}: the COLMAP model has no registered image")
+    bad = [pid for pid, p in rec.points3D.items() if not np.all(np.isfinite(p.xyz))]
+    for pid in bad:
+        rec.delete_point3D(pid)
+    if bad:
+        logger.warning("%s: dropped %d 3D points with NaN/inf coordinates", model_dir, len(bad))
+    return rec
+
+
+def undistorted_pinhole(camera: pycolmap.Camera, max_image_size: int = -1) -> pycolmap.Camera:
+    """The PINHOLE camera of the undistorted view (pinhole models are kept, maybe rescaled).
+
+    Parameters
+    ----------
+    camera : pycolmap camera of any model.
+    max_image_size : longest side of the output in pixels, -1 = no limit.
+    """
+    if camera.model.name in PINHOLE_MODELS:
+        fx, fy = camera.focal_length_x, camera.focal_length_y
+        out = pycolmap.Camera(
+            model="PINHOLE", width=camera.width, height=camera.height,
+            params=[fx, fy, camera.principal_point_x, camera.principal_point_y],
+        )
+    else:
+        opts = pycolmap.UndistortCameraOptions()
+        out = pycolmap.undistort_camera(opts, camera)
+    if max_image_size > 0 and max(out.width, out.height) > max_image_size:
+        s = max_image_size / max(out.width, out.height)
+        out.rescale(s)
+    return out
+
+
+def camera_is_finite(camera: pycolmap.Camera) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(camera.params))))
+
+
+def pinhole_K(camera: pycolmap.Camera) -> np.ndarray:
+    """(3, 3) intrinsics of a PINHOLE pycolmap camera, pixels (COLMAP pixel convention)."""
+    fx, fy, cx, cy = np.asarray(camera.params, dtype=np.float64)[:4]
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def iter_views(
+    rec: pycolmap.Reconstruction, *, max_image_size: int = -1
+) -> Iterator[tuple[Optional[View], str, Optional[str]]]:
+    """Yield ``(view, name, skip_reason)`` for every registered image, sorted by name.
+
+    A view that cannot be used (non-finite camera or pose) is yielded as ``None``
+    with the reason; the caller logs and reports it.
+    """
+    undist_cache: dict[int, pycolmap.Camera] = {}
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    for im in images:
+        cam = rec.cameras[im.camera_id]
+        if not camera_is_finite(cam):
+            yield None, im.name, f"camera {im.camera_id} has non-finite parameters"
+            continue
+        pose = np.asarray(im.cam_from_world().matrix(), dtype=np.float64)
+        if not np.all(np.isfinite(pose)):
+            yield None, im.name, "pose has non-finite values"
+            continue
+        if im.camera_id not in undist_cache:
+            undist_cache[im.camera_id] = undistorted_pinhole(cam, max_image_size)
+        ucam = undist_cache[im.camera_id]
+        yield View(
+            image_id=int(im.image_id), name=im.name, camera=cam, undistorted_camera=ucam,
+            K=pinhole_K(ucam), cam_from_world=pose,
+        ), im.name, None
+
+
+def undistortion_maps(camera: pycolmap.Camera, undistorted: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel source coordinates for resampling a distorted image.
+
+    Returns
+    -------
+    map_x, map_y : (H_u, W_u) float32, the distorted image's pixel (OpenCV
+    convention, pixel centres at integers) seen by each undistorted pixel.
+    """
+    Ku = pinhole_K(undistorted)
+    H, W = undistorted.height, undistorted.width
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack(
+        [(u.ravel() - Ku[0, 2]) / Ku[0, 0], (v.ravel() - Ku[1, 2]) / Ku[1, 1], np.ones(H * W)], axis=1
+    )
+    src = camera.img_from_cam(rays, check_cheirality=False)
+    src = np.asarray(src, dtype=np.float64).reshape(H, W, 2) - 0.5
+    return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32)
+
+
+def load_view_image(view: View, image_dir: Path | str) -> np.ndarray:
+    """Read a view's image and return it undistorted.
+
+    Parameters
+    ----------
+    view : the view.
+    image_dir : folder the COLMAP image names are relative to.
+
+    Returns
+    -------
+    (H, W, 3) uint8 RGB at the undistorted camera's resolution.
+    """
+    import cv2
+
+    path = Path(image_dir) / view.name
+    rgb = read_rgb(path)
+    if (rgb.shape[1], rgb.shape[0]) != (view.camera.width, view.camera.height):
+        raise SceneError(
+            f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]} but its COLMAP camera is "
+            f"{view.camera.width}x{view.camera.height}"
+        )
+    ucam = view.undistorted_camera
+    if not view.needs_undistortion and (ucam.width, ucam.height) == (rgb.shape[1], rgb.shape[0]):
+        return rgb
+    if view._maps is None:
+        view._maps = undistortion_maps(view.camera, ucam)
+    map_x, map_y = view._maps
+    return cv2.remap(rgb, map_x, map_y, interpolation=cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
+    """Depth statistics of the SfM observations, in SfM units.
+
+    Returns
+    -------
+    dict with ``median_depth``, ``p02_depth``, ``p98_depth`` (camera z of every
+    observation with a 3D point), ``median_focal`` (pixels) and ``extent``
+    (diagonal of the 1-99 percentile box of the 3D points).
+    """
+    zs, focals = [], []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        T = np.asarray(im.cam_from_world().matrix())
+        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+        if not ids:
+            continue
+        X = np.array([rec.points3D[i].xyz for i in ids if rec.exists_point3D(i)])
+        if len(X) == 0:
+            continue
+        z = X @ T[2, :3] + T[2, 3]
+        zs.append(z[np.isfinite(z) & (z > 0)])
+        focals.append(rec.cameras[im.camera_id].mean_focal_length())
+    if not zs or sum(len(z) for z in zs) == 0:
+        raise SceneError("the model has no 3D point in front of any camera")
+    z = np.concatenate(zs)
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    lo, hi = np.percentile(pts, [1, 99], axis=0)
+    return dict(
+        median_depth=float(np.median(z)), p02_depth=float(np.percentile(z, 2)),
+        p98_depth=float(np.percentile(z, 98)), max_depth=float(z.max()),
+        median_focal=float(np.median(focals)), extent=float(np.linalg.norm(hi - lo)),
+    )

@@ -1,0 +1,182 @@
+"""Per-view sparse depth from SfM tracks.
+
+For a view, the sparse depth comes from the image's own observations (its
+``points2D`` that carry a ``point3D_id``), not from projecting every 3D point:
+a point that the image did not observe may be occluded there. Each observation's
+keypoint is mapped into the undistorted pixel grid through the original camera
+(``cam_from_img``) and the undistorted pinhole ``K``; its depth is the camera-frame
+z of the triangulated point, in SfM units.
+
+Collisions: when several observations fall in one pixel, the nearest (smallest z)
+is kept, since it is the surface the pixel sees; the others are counted.
+
+Weights: ``w = min(track_length, 8) / 8 / (1 + (reprojection_error / 1 px)^2)``,
+so long, consistent tracks count more. Weights lie in (0, 1].
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Iterable, Optional
+
+import numpy as np
+import pycolmap
+
+from .scene import View
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class SparseDepth:
+    """Sparse depth of one view.
+
+    Attributes
+    ----------
+    depth : (H, W) float32 camera z in SfM units, 0 = no observation.
+    weights : (H, W) float32 per-point weight in (0, 1], 0 where no observation.
+    uv : (N, 2) float64 undistorted pixel coordinates (COLMAP convention) of the kept points.
+    z : (N,) float64 camera-frame depth of the kept points, SfM units.
+    point3D_ids : (N,) int64 ids of the kept points.
+    n_collisions : observations dropped because a nearer one fell in the same pixel.
+    """
+
+    depth: np.ndarray
+    weights: np.ndarray
+    uv: np.ndarray
+    z: np.ndarray
+    point3D_ids: np.ndarray
+    n_collisions: int = 0
+
+    @property
+    def count(self) -> int:
+        return int(len(self.z))
+
+
+def point_weights(track_length: np.ndarray, reprojection_error: np.ndarray) -> np.ndarray:
+    """Per-point weights from track length (count) and reprojection error (pixels)."""
+    tl = np.minimum(np.asarray(track_length, dtype=np.float64), 8.0) / 8.0
+    err = np.nan_to_num(np.asarray(reprojection_error, dtype=np.float64), nan=1.0, posinf=1e3)
+    return tl / (1.0 + err**2)
+
+
+def heldout_point_ids(point3D_ids: Iterable[int], fraction: float, seed: int = 0) -> set[int]:
+    """Choose a fraction of tracks to withhold for validation, deterministically.
+
+    Parameters
+    ----------
+    point3D_ids : all 3D point ids of the model.
+    fraction : share of tracks to withhold, in [0, 1).
+    seed : random seed; the same ids, fraction and seed give the same set.
+    """
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"holdout fraction must be in [0, 1), got {fraction}")
+    ids = np.array(sorted(point3D_ids), dtype=np.int64)
+    if fraction == 0 or len(ids) == 0:
+        return set()
+    rng = np.random.default_rng(seed)
+    n = int(round(fraction * len(ids)))
+    return set(int(i) for i in rng.choice(ids, size=n, replace=False))
+
+
+def observations(
+    rec: pycolmap.Reconstruction, view: View, exclude: Optional[set[int]] = None,
+    only: Optional[set[int]] = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The view's SfM observations in the undistorted pixel grid.
+
+    Returns
+    -------
+    uv : (N, 2) undistorted pixel coordinates, z : (N,) camera depth (SfM units),
+    ids : (N,) point3D ids, track_length : (N,), error : (N,) reprojection error (px).
+    Points behind the camera or with non-finite coordinates are left out.
+    """
+    image = rec.images[view.image_id]
+    xy, ids = [], []
+    for p in image.points2D:
+        if not p.has_point3D():
+            continue
+        pid = int(p.point3D_id)
+        if (exclude and pid in exclude) or (only is not None and pid not in only):
+            continue
+        if not rec.exists_point3D(pid):
+            continue
+        xy.append(p.xy)
+        ids.append(pid)
+    if not ids:
+        e = np.zeros(0)
+        return np.zeros((0, 2)), e, np.zeros(0, np.int64), e, e
+    xy = np.asarray(xy, dtype=np.float64)
+    ids = np.asarray(ids, dtype=np.int64)
+    pts = [rec.points3D[i] for i in ids]
+    X = np.array([q.xyz for q in pts], dtype=np.float64)
+    tl = np.array([q.track.length() for q in pts], dtype=np.float64)
+    err = np.array([q.error for q in pts], dtype=np.float64)
+    Xc = X @ view.cam_from_world[:, :3].T + view.cam_from_world[:, 3]
+    z = Xc[:, 2]
+    # the keypoint, not the reprojection, fixes the pixel: that is where the image saw it
+    if view.needs_undistortion:
+        nrm = np.asarray(view.camera.cam_from_img(xy), dtype=np.float64).reshape(-1, 2)
+    else:
+        c = view.camera
+        nrm = np.stack([(xy[:, 0] - c.principal_point_x) / c.focal_length_x,
+                        (xy[:, 1] - c.principal_point_y) / c.focal_length_y], axis=1)
+    K = view.K
+    uv = np.stack([K[0, 0] * nrm[:, 0] + K[0, 2], K[1, 1] * nrm[:, 1] + K[1, 2]], axis=1)
+    ok = np.isfinite(z) & (z > 0) & np.all(np.isfinite(uv), axis=1)
+    return uv[ok], z[ok], ids[ok], tl[ok], err[ok]
+
+
+def rasterize_sparse(
+    uv: np.ndarray, z: np.ndarray, weights: np.ndarray, height: int, width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Splat points into a depth map, nearest point per pixel.
+
+    Parameters
+    ----------
+    uv : (N, 2) pixel coordinates (COLMAP convention: pixel (i, j) covers
+        [j, j+1) x [i, i+1)).
+    z : (N,) depth; weights : (N,) weights.
+    height, width : output size in pixels.
+
+    Returns
+    -------
+    depth (H, W) float32, weight (H, W) float32, keep (N,) bool (points kept), n_collisions.
+    """
+    col = np.floor(uv[:, 0]).astype(np.int64)
+    row = np.floor(uv[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    idx = np.nonzero(inside)[0]
+    lin = row[idx] * width + col[idx]
+    # sort by pixel, then depth: the first of each pixel run is the nearest
+    order = np.lexsort((z[idx], lin))
+    lin_sorted = lin[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = lin_sorted[1:] != lin_sorted[:-1]
+    kept = idx[order[first]]
+    depth = np.zeros(height * width, np.float32)
+    wmap = np.zeros(height * width, np.float32)
+    depth[lin_sorted[first]] = z[kept]
+    wmap[lin_sorted[first]] = weights[kept]
+    keep = np.zeros(len(z), dtype=bool)
+    keep[kept] = True
+    return depth.reshape(height, width), wmap.reshape(height, width), keep, int((~first).sum())
+
+
+def sparse_depth_for_view(
+    rec: pycolmap.Reconstruction, view: View, *, exclude: Optional[set[int]] = None
+) -> SparseDepth:
+    """Sparse depth map of a view from its own SfM observations.
+
+    Parameters
+    ----------
+    rec : the reconstruction (SfM units).
+    view : the view (undistorted pixel grid).
+    exclude : point3D ids withheld from the input (validation tracks).
+    """
+    uv, z, ids, tl, err = observations(rec, view, exclude=exclude)
+    w = point_weights(tl, err)
+    depth, wmap, keep, n_coll = rasterize_sparse(uv, z, w, view.height, view.width)
+    return SparseDepth(depth=depth, weights=wmap, uv=uv[keep], z=z[keep],
+                       point3D_ids=ids[keep], n_collisions=n_coll)
