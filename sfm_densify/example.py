@@ -1,0 +1,696 @@
+"""Embedded example: a procedural, textured scene rendered offline, then a real SfM.
+
+The scene is a room (floor and four walls) holding boxes, spheres, a cylinder and a
+free-standing panel, all carrying a solid (3D) procedural noise texture so that SIFT
+finds many features that are stable across views. It is rendered with Open3D ray
+casting from a ring (``"default"``) or an arc (``"tiny"``) of pinhole cameras to RGB
+images and ground-truth z-depth, and pycolmap runs SIFT extraction, exhaustive
+matching and incremental mapping on the images with the (known, fixed) PINHOLE
+intrinsics, so the SfM model's views have exactly the ground-truth pixel grid.
+
+Frames and units
+----------------
+* World / GT frame: z up, units are metres ("GT units"). The SfM model has its own,
+  arbitrary similarity frame ("SfM units"); :mod:`sfm_densify.evaluate` fits a Sim3
+  between the two from the camera centres.
+* Cameras follow COLMAP: x right, y down, z forward; ``cam_from_world`` is a 3x4
+  ``[R | t]`` with ``X_cam = R @ X_world + t``; pixel ``(col, row)`` has its centre at
+  continuous image coordinates ``(col + 0.5, row + 0.5)``.
+* Depth is z-depth (distance along the optical axis), float32, 0 = no surface.
+
+Layout written by :func:`build_example`::
+
+    OUT/images/<name>.png       rendered RGB images
+    OUT/sparse/0/               COLMAP binary model (cameras.bin, images.bin, points3D.bin)
+    OUT/gt/<name>.npy           GT z-depth, float32 (H, W), metres, 0 = miss
+    OUT/gt/cameras.json         per image: K (3x3), cam_from_world (3x4, GT frame), size
+    OUT/gt/mesh.ply             GT mesh (GT frame, metres, vertex colours)
+    OUT/database.db             the COLMAP feature database (kept for inspection)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "ExampleScene",
+    "PRESETS",
+    "Preset",
+    "Renderer",
+    "build_example",
+    "camera_poses",
+    "intrinsics",
+    "look_at",
+    "procedural_scene",
+    "render_depth",
+    "run_example",
+    "solid_noise",
+]
+
+
+# --------------------------------------------------------------------------- presets
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Rendering and capture settings of an example.
+
+    Attributes
+    ----------
+    n_views : number of rendered images.
+    width, height : image size in pixels.
+    focal_factor : focal length in pixels divided by ``width`` (fx = fy).
+    arc_deg : angular span of the camera positions around the scene centre, degrees
+        (360 = full ring, the views are then evenly spaced without a duplicate).
+    radius : distance of the cameras from the scene's vertical axis, metres.
+    height_m : mean camera height above the floor, metres.
+    supersample : RGB anti-aliasing, rays per pixel along each axis.
+    min_registered_fraction : SfM must register at least this share of the images.
+    """
+
+    n_views: int
+    width: int
+    height: int
+    focal_factor: float = 0.85
+    arc_deg: float = 360.0
+    radius: float = 3.2
+    height_m: float = 1.5
+    supersample: int = 2
+    min_registered_fraction: float = 0.8
+
+
+PRESETS: dict[str, Preset] = {
+    "default": Preset(n_views=24, width=640, height=480, arc_deg=360.0),
+    "tiny": Preset(n_views=8, width=320, height=240, arc_deg=70.0, radius=3.0),
+}
+
+
+# --------------------------------------------------------------------------- texture
+
+
+def _hash3(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, salt: int) -> np.ndarray:
+    """Integer lattice hash -> uniform float32 values in [0, 1). Inputs int arrays, same shape."""
+    with np.errstate(over="ignore"):
+        h = (ix.astype(np.uint32) * np.uint32(0x8DA6B343)
+             ^ iy.astype(np.uint32) * np.uint32(0xD8163841)
+             ^ iz.astype(np.uint32) * np.uint32(0xCB1AB31F)
+             ^ np.uint32((salt * 0x9E3779B9) & 0xFFFFFFFF))
+        h ^= h >> np.uint32(15)
+        h *= np.uint32(0x2C1B3C6D)
+        h ^= h >> np.uint32(12)
+        h *= np.uint32(0x297A2D39)
+        h ^= h >> np.uint32(15)
+    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / 16777216.0)
+
+
+def _value_noise(p: np.ndarray, salt: int) -> np.ndarray:
+    """Trilinear value noise with smoothstep fade at lattice spacing 1.
+
+    Parameters
+    ----------
+    p : (N, 3) float positions in lattice units.
+
+    Returns
+    -------
+    (N,) float32 values in [0, 1].
+    """
+    f = np.floor(p)
+    i = f.astype(np.int64)
+    w = (p - f).astype(np.float32)
+    w = w * w * (3.0 - 2.0 * w)
+    x0, y0, z0 = i[:, 0], i[:, 1], i[:, 2]
+    x1, y1, z1 = x0 + 1, y0 + 1, z0 + 1
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+
+    def lerp(a, b, t):
+        return a + t * (b - a)
+
+    c00 = lerp(_hash3(x0, y0, z0, salt), _hash3(x1, y0, z0, salt), wx)
+    c10 = lerp(_hash3(x0, y1, z0, salt), _hash3(x1, y1, z0, salt), wx)
+    c01 = lerp(_hash3(x0, y0, z1, salt), _hash3(x1, y0, z1, salt), wx)
+    c11 = lerp(_hash3(x0, y1, z1, salt), _hash3(x1, y1, z1, salt), wx)
+    return lerp(lerp(c00, c10, wy), lerp(c01, c11, wy), wz)
+
+
+def solid_noise(points: np.ndarray, *, octaves: tuple[float, ...] = (1.5, 3.0, 6.0, 12.0, 24.0),
+                salt: int = 0, falloff: float = 0.5) -> np.ndarray:
+    """Multi-octave solid value noise, a fixed function of the 3D position.
+
+    Parameters
+    ----------
+    points : (N, 3) positions, world frame, metres.
+    octaves : lattice frequencies, cycles per metre; amplitude ~ frequency**-falloff.
+    salt : selects an independent noise field.
+
+    Returns
+    -------
+    (N,) float32 in about [0, 1] (normalised sum of octaves).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    total = np.zeros(len(points), np.float32)
+    norm = 0.0
+    for k, freq in enumerate(octaves):
+        amp = freq ** -falloff
+        # a per-octave offset keeps lattice planes of different octaves apart
+        total += amp * _value_noise(points * freq + 0.37 * (k + 1), salt * 131 + k)
+        norm += amp
+    return total / norm
+
+
+def shade(points: np.ndarray, normals: np.ndarray, base_rgb: np.ndarray) -> np.ndarray:
+    """View-independent shading: base colour x solid-noise texture x Lambert light.
+
+    Parameters
+    ----------
+    points : (N, 3) surface points, world frame, metres.
+    normals : (N, 3) unit surface normals, world frame (either orientation).
+    base_rgb : (N, 3) base colours in [0, 1].
+
+    Returns
+    -------
+    (N, 3) float64 linear RGB in [0, 1].
+    """
+    n0 = solid_noise(points, octaves=(3.0, 7.0, 16.0, 32.0), salt=1, falloff=0.0)
+    # contrast stretch around the mean -> blob-like, high-contrast structure for SIFT
+    lum = 1.0 / (1.0 + np.exp(-(n0 - 0.5) * 16.0))
+    tint = solid_noise(points, octaves=(1.0, 2.5), salt=2)
+    albedo = base_rgb * (0.08 + 0.92 * lum[:, None]) * (0.75 + 0.5 * tint[:, None])
+    light = np.array([0.35, -0.45, 0.82])
+    light /= np.linalg.norm(light)
+    lambert = np.abs(normals @ light)
+    return np.clip(albedo * (0.55 + 0.45 * lambert[:, None]), 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- scene
+
+
+def _quad(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two triangles of a planar quad given its 4 corners in order (4, 3)."""
+    return np.asarray(corners, float), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _box(size, center, yaw) -> tuple[np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_box(*size)
+    v = np.asarray(m.vertices) - np.asarray(size) / 2.0
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return v @ Rz.T + np.asarray(center), np.asarray(m.triangles)
+
+
+def _sphere(radius, center) -> tuple[np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=48)
+    return np.asarray(m.vertices) + np.asarray(center), np.asarray(m.triangles)
+
+
+def _cylinder(radius, height, center) -> tuple[np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=height, resolution=64,
+                                                  split=1)
+    return np.asarray(m.vertices) + np.asarray(center), np.asarray(m.triangles)
+
+
+def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
+    import colorsys
+
+    return np.array(colorsys.hsv_to_rgb(h, s, v))
+
+
+def procedural_scene(seed: int = 0, *, room_half: float = 4.5, wall_height: float = 3.0):
+    """The example's ground-truth geometry: a room with objects, deterministic in ``seed``.
+
+    Parameters
+    ----------
+    seed : layout, sizes and colours of the objects.
+    room_half : half the side of the square room, metres (floor is
+        ``[-room_half, room_half]^2`` at z = 0).
+    wall_height : metres.
+
+    Returns
+    -------
+    open3d.geometry.TriangleMesh in the world (GT) frame, metres, with per-vertex base
+    colours (the renderer multiplies them by :func:`solid_noise` texture and light).
+    Objects stay within about 1.8 m of the vertical axis so that the camera ring of the
+    presets sees them from outside.
+    """
+    import open3d as o3d
+
+    rng = np.random.default_rng(seed)
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def add(vt, color):
+        v, t = vt
+        parts.append((v, t, np.broadcast_to(np.asarray(color, float), v.shape).copy()))
+
+    a, hgt = room_half, wall_height
+    add(_quad([[-a, -a, 0], [a, -a, 0], [a, a, 0], [-a, a, 0]]), _hsv_to_rgb(0.08, 0.35, 0.85))
+    wall_hues = rng.uniform(0, 1, 4)
+    for k, (p0, p1) in enumerate([((-a, -a), (a, -a)), ((a, -a), (a, a)),
+                                  ((a, a), (-a, a)), ((-a, a), (-a, -a))]):
+        add(_quad([[*p0, 0], [*p1, 0], [*p1, hgt], [*p0, hgt]]),
+            _hsv_to_rgb(wall_hues[k], 0.45, 0.9))
+
+    # objects: rejection-sample footprints (centre, radius) inside r < 1.8 m
+    placed: list[tuple[np.ndarray, float]] = []
+
+    def place(r_obj: float, r_max: float = 1.8) -> np.ndarray:
+        for _ in range(500):
+            c = rng.uniform(-r_max, r_max, 2)
+            if np.linalg.norm(c) + r_obj > r_max:
+                continue
+            if all(np.linalg.norm(c - c2) > r_obj + r2 + 0.1 for c2, r2 in placed):
+                placed.append((c, r_obj))
+                return c
+        raise RuntimeError("could not place an object; the layout is too crowded")
+
+    # a free-standing panel through the middle-ish: a strong depth discontinuity
+    panel = np.array([rng.uniform(1.0, 1.4), 0.08, rng.uniform(1.2, 1.7)])
+    c = place(panel[0] / 2)
+    add(_box(panel, [*c, panel[2] / 2], rng.uniform(0, np.pi)), _hsv_to_rgb(rng.uniform(), 0.6, 0.9))
+    for _ in range(4):
+        size = rng.uniform([0.3, 0.3, 0.25], [0.8, 0.8, 0.9])
+        c = place(0.5 * np.hypot(size[0], size[1]))
+        add(_box(size, [*c, size[2] / 2], rng.uniform(0, np.pi)),
+            _hsv_to_rgb(rng.uniform(), rng.uniform(0.4, 0.8), 0.9))
+    for _ in range(2):
+        r = rng.uniform(0.2, 0.4)
+        c = place(r)
+        add(_sphere(r, [*c, r + rng.uniform(0.0, 0.3)]), _hsv_to_rgb(rng.uniform(), 0.7, 0.95))
+    r, h = rng.uniform(0.15, 0.3), rng.uniform(0.6, 1.2)
+    c = place(r)
+    add(_cylinder(r, h, [*c, h / 2]), _hsv_to_rgb(rng.uniform(), 0.6, 0.9))
+
+    verts, tris, cols, off = [], [], [], 0
+    for v, t, col in parts:
+        verts.append(v)
+        tris.append(t + off)
+        cols.append(col)
+        off += len(v)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.concatenate(verts)),
+                                     o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(cols))
+    mesh.compute_triangle_normals()
+    return mesh
+
+
+# --------------------------------------------------------------------------- cameras
+
+
+def intrinsics(preset: Preset | str) -> np.ndarray:
+    """(3, 3) pinhole K of a preset (pixels; principal point at the image centre)."""
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    f = p.focal_factor * p.width
+    return np.array([[f, 0, p.width / 2.0], [0, f, p.height / 2.0], [0, 0, 1.0]])
+
+
+def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """(3, 4) cam_from_world of a camera at ``center`` looking at ``target`` (world frame).
+
+    COLMAP camera axes: x right, y down, z forward; ``up`` is the world's up direction.
+    """
+    center = np.asarray(center, float)
+    f = np.asarray(target, float) - center
+    f /= np.linalg.norm(f)
+    r = np.cross(f, np.asarray(up, float))
+    if np.linalg.norm(r) < 1e-9:
+        raise ValueError("viewing direction parallel to the up vector")
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    R = np.stack([r, d, f])
+    return np.concatenate([R, (-R @ center)[:, None]], 1)
+
+
+def camera_poses(preset: Preset | str, seed: int = 0) -> list[np.ndarray]:
+    """Cam_from_world (3, 4) poses of a preset, GT frame, deterministic in ``seed``.
+
+    Cameras lie on an arc of radius ``preset.radius`` around the z axis, with a small
+    height wobble (so the centres are not coplanar), looking at points near the axis.
+    """
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    rng = np.random.default_rng(seed + 1000)
+    n = p.n_views
+    if p.arc_deg >= 360.0:
+        ang = np.deg2rad(np.arange(n) * 360.0 / n)
+    else:
+        ang = np.deg2rad(np.linspace(-p.arc_deg / 2, p.arc_deg / 2, n)) - np.pi / 2
+    poses = []
+    for k, t in enumerate(ang):
+        c = np.array([p.radius * np.cos(t), p.radius * np.sin(t),
+                      p.height_m + 0.2 * np.sin(2.7 * k + 0.3)])
+        target = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.5, 0.8)])
+        poses.append(look_at(c, target))
+    return poses
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+class Renderer:
+    """Ray-casting renderer of a coloured triangle mesh (build once, render many views).
+
+    Parameters
+    ----------
+    mesh : open3d.geometry.TriangleMesh (legacy) or trimesh.Trimesh, world frame.
+        Vertex colours (if any) are the base colour; grey otherwise.
+    """
+
+    def __init__(self, mesh):
+        import open3d as o3d
+
+        if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh
+            V = np.asarray(mesh.vertices, np.float64)
+            F = np.asarray(mesh.faces, np.int64)
+            try:
+                C = np.asarray(mesh.visual.vertex_colors, np.float64)[:, :3] / 255.0
+            except Exception:  # pragma: no cover - trimesh without colours
+                C = np.full_like(V, 0.7)
+        else:
+            V = np.asarray(mesh.vertices, np.float64)
+            F = np.asarray(mesh.triangles, np.int64)
+            C = np.asarray(mesh.vertex_colors, np.float64) if mesh.has_vertex_colors() \
+                else np.full_like(V, 0.7)
+        if len(F) == 0:
+            raise ValueError("mesh has no triangles")
+        self.vertices, self.triangles, self.colors = V, F, C
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)),
+                                 o3d.core.Tensor(F.astype(np.uint32)))
+
+    def cast(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int,
+             offsets: np.ndarray) -> dict:
+        """Cast one ray per pixel and sub-pixel offset.
+
+        Parameters
+        ----------
+        K : (3, 3) intrinsics, pixels. cam_from_world : (3, 4) world -> camera.
+        offsets : (S, 2) sub-pixel positions in [0, 1) of each ray inside its pixel
+            (0.5, 0.5 = pixel centre).
+
+        Returns
+        -------
+        dict of arrays shaped (S, H, W[, k]): ``depth`` (z-depth, world units, inf =
+        miss), ``prim`` (triangle index), ``uv`` (barycentrics of vertices 1 and 2),
+        ``normal`` (world frame), ``point`` (world frame).
+        """
+        import open3d as o3d
+
+        K = np.asarray(K, np.float64)
+        P = np.asarray(cam_from_world, np.float64)
+        R, t = P[:, :3], P[:, 3]
+        center = -R.T @ t
+        cols, rows = np.meshgrid(np.arange(width), np.arange(height))
+        xs = cols[None] + offsets[:, 0, None, None]
+        ys = rows[None] + offsets[:, 1, None, None]
+        d_cam = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1],
+                          np.ones_like(xs)], -1)  # z component 1 -> t_hit is z-depth
+        d_world = d_cam @ R  # = (R.T @ d_cam.T).T
+        rays = np.concatenate([np.broadcast_to(center, d_world.shape), d_world], -1)
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        depth = ans["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(depth)
+        point = center + d_world * np.where(hit, depth, 0.0)[..., None]
+        return dict(depth=depth, prim=ans["primitive_ids"].numpy().astype(np.int64),
+                    uv=ans["primitive_uvs"].numpy().astype(np.float64),
+                    normal=ans["primitive_normals"].numpy().astype(np.float64),
+                    point=point, hit=hit)
+
+    def render(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int,
+               *, supersample: int = 2, background=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """Render a view; see :func:`render_depth`."""
+        s = int(supersample)
+        if s < 1:
+            raise ValueError("supersample must be >= 1")
+        g = (np.arange(s) + 0.5) / s
+        offsets = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+        c = self.cast(K, cam_from_world, width, height, np.array([[0.5, 0.5]]))
+        depth = np.where(c["hit"][0], c["depth"][0], 0.0).astype(np.float32)
+        if s == 1:
+            sub = c
+        else:
+            sub = self.cast(K, cam_from_world, width, height, offsets)
+        hit = sub["hit"]
+        rgb = np.zeros(hit.shape + (3,))
+        tri = self.triangles[sub["prim"][hit]]
+        uv = sub["uv"][hit]
+        w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+        base = np.einsum("nk,nkc->nc", w, self.colors[tri])
+        rgb[hit] = shade(sub["point"][hit], sub["normal"][hit], base)
+        rgb[~hit] = background
+        rgb = rgb.mean(0)
+        rgb8 = np.clip(np.round(255.0 * rgb), 0, 255).astype(np.uint8)
+        return rgb8, depth
+
+
+def render_depth(mesh_or_scene, K: np.ndarray, cam_from_world: np.ndarray, width: int,
+                 height: int, *, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Render RGB and ground-truth z-depth of a mesh from a pinhole camera.
+
+    Parameters
+    ----------
+    mesh_or_scene : open3d.geometry.TriangleMesh, trimesh.Trimesh or a
+        :class:`Renderer` (reuse one across views: building it costs a BVH).
+    K : (3, 3) intrinsics, pixels; COLMAP convention (pixel centres at +0.5).
+    cam_from_world : (3, 4) ``[R | t]``, world -> camera, camera x right, y down,
+        z forward.
+    width, height : image size, pixels.
+    supersample : rays per pixel along each axis for the colour (anti-aliasing);
+        depth is always cast through the pixel centre.
+
+    Returns
+    -------
+    rgb : (H, W, 3) uint8 (the shaded values scaled to 0..255, no gamma).
+    depth : (H, W) float32 z-depth in the mesh's units (camera frame z), 0 = miss.
+    """
+    r = mesh_or_scene if isinstance(mesh_or_scene, Renderer) else Renderer(mesh_or_scene)
+    return r.render(K, cam_from_world, width, height, supersample=supersample)
+
+
+# --------------------------------------------------------------------------- the example
+
+
+@dataclass
+class ExampleScene:
+    """Paths of a built example, with helpers to load its ground truth.
+
+    Attributes
+    ----------
+    root : the example folder. sparse_dir : ``root/sparse/0`` (COLMAP binary model,
+    SfM frame and units). image_dir : ``root/images``. gt_dir : ``root/gt``.
+    gt_mesh : ``root/gt/mesh.ply`` (GT frame, metres).
+    """
+
+    root: Path
+    sparse_dir: Path
+    image_dir: Path
+    gt_dir: Path
+    gt_mesh: Path
+    preset: str = "default"
+    seed: int = 0
+    stats: dict = field(default_factory=dict)
+
+    @classmethod
+    def at(cls, root) -> "ExampleScene":
+        """The example in ``root`` (raises FileNotFoundError if it is incomplete)."""
+        root = Path(root)
+        sc = cls(root=root, sparse_dir=root / "sparse" / "0", image_dir=root / "images",
+                 gt_dir=root / "gt", gt_mesh=root / "gt" / "mesh.ply")
+        missing = [p for p in (sc.sparse_dir / "images.bin", sc.gt_dir / "cameras.json",
+                               sc.gt_mesh, sc.image_dir) if not p.exists()]
+        if missing:
+            raise FileNotFoundError(f"{root} is not a complete example: missing {missing[0]}")
+        meta = json.loads((sc.gt_dir / "cameras.json").read_text())
+        sc.preset, sc.seed = meta.get("preset", "default"), meta.get("seed", 0)
+        sc.stats = meta.get("stats", {})
+        return sc
+
+    def gt_cameras(self) -> dict[str, dict]:
+        """Per image name: ``K`` (3, 3), ``cam_from_world`` (3, 4, GT frame), ``width``, ``height``."""
+        meta = json.loads((self.gt_dir / "cameras.json").read_text())
+        return {name: dict(K=np.array(v["K"]), cam_from_world=np.array(v["cam_from_world"]),
+                           width=int(v["width"]), height=int(v["height"]))
+                for name, v in meta["images"].items()}
+
+    def image_names(self) -> list[str]:
+        return sorted(self.gt_cameras())
+
+    def gt_depth(self, name: str) -> np.ndarray:
+        """(H, W) float32 GT z-depth of image ``name``, metres, 0 = miss."""
+        return np.load(self.gt_dir / f"{name}.npy")
+
+    def load_mesh(self):
+        """The GT mesh as an open3d.geometry.TriangleMesh (GT frame, metres)."""
+        import open3d as o3d
+
+        return o3d.io.read_triangle_mesh(str(self.gt_mesh))
+
+    def load_reconstruction(self):
+        import pycolmap
+
+        return pycolmap.Reconstruction(str(self.sparse_dir))
+
+
+def _run_sfm(db: Path, image_dir: Path, names: list[str], K: np.ndarray, out: Path,
+             num_threads: int, seed: int) -> "pycolmap.Reconstruction":
+    """SIFT + exhaustive matching + incremental mapping with fixed PINHOLE intrinsics."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(f"{x:.10g}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    extract = pycolmap.FeatureExtractionOptions()
+    extract.num_threads = num_threads
+    extract.use_gpu = False
+    extract.sift.max_num_features = 4096
+    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extract,
+                              device=pycolmap.Device.cpu)
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = num_threads
+    match.use_gpu = False
+    pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = num_threads
+    opts.random_seed = seed
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.multiple_models = False
+    recs = pycolmap.incremental_mapping(db, image_dir, out, options=opts)
+    if not recs:
+        raise RuntimeError(f"SfM failed: incremental mapping reconstructed nothing from {len(names)} "
+                           f"images in {image_dir} (too few matches?)")
+    return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+def build_example(out_dir, *, preset: str = "default", seed: int = 0, overwrite: bool = False,
+                  num_threads: int = 2) -> ExampleScene:
+    """Render the procedural scene and run a real pycolmap SfM on the images.
+
+    Parameters
+    ----------
+    out_dir : folder to write (see the module docstring for the layout). An existing
+        complete example with the same preset and seed is reused unless ``overwrite``.
+    preset : ``"default"`` (24 views, 640x480, full ring) or ``"tiny"`` (8 views,
+        320x240, 70 degree arc; about 15 s on 2 cores).
+    seed : scene layout and camera jitter; the images are a deterministic function of
+        (preset, seed).
+    num_threads : threads for feature extraction, matching and mapping.
+
+    Returns
+    -------
+    ExampleScene
+
+    Raises
+    ------
+    RuntimeError if SfM registers fewer than ``preset.min_registered_fraction`` of the
+    images (the message names the counts and the folder).
+    """
+    import pycolmap
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    p = PRESETS[preset]
+    root = Path(out_dir)
+    if root.exists() and not overwrite:
+        try:
+            sc = ExampleScene.at(root)
+            if sc.preset == preset and sc.seed == seed:
+                logger.info("reusing the example in %s", root)
+                return sc
+            raise FileExistsError(f"{root} holds an example with preset={sc.preset!r}, seed={sc.seed}; "
+                                  "pass overwrite=True to rebuild it")
+        except FileNotFoundError:
+            pass  # incomplete: rebuild below
+    t0 = time.perf_counter()
+    for sub in ("images", "sparse", "gt", "database.db", "_mapper"):
+        q = root / sub
+        if q.is_dir():
+            shutil.rmtree(q)
+        elif q.exists():
+            q.unlink()
+    image_dir, gt_dir = root / "images", root / "gt"
+    image_dir.mkdir(parents=True)
+    gt_dir.mkdir(parents=True)
+
+    import cv2
+    import open3d as o3d
+
+    mesh = procedural_scene(seed)
+    renderer = Renderer(mesh)
+    K = intrinsics(p)
+    poses = camera_poses(p, seed)
+    meta = dict(preset=preset, seed=seed, units="metres (GT frame, z up)",
+                depth="z-depth float32, 0 = miss", images={})
+    names = []
+    for k, P in enumerate(poses):
+        name = f"view_{k:03d}.png"
+        rgb, depth = renderer.render(K, P, p.width, p.height, supersample=p.supersample)
+        if not cv2.imwrite(str(image_dir / name), rgb[..., ::-1]):
+            raise OSError(f"could not write {image_dir / name}")
+        np.save(gt_dir / f"{name}.npy", depth)
+        meta["images"][name] = dict(K=K.tolist(), cam_from_world=P.tolist(),
+                                    width=p.width, height=p.height)
+        names.append(name)
+    o3d.io.write_triangle_mesh(str(gt_dir / "mesh.ply"), mesh)
+    t_render = time.perf_counter() - t0
+    logger.info("rendered %d views of %dx%d in %.1f s", len(names), p.width, p.height, t_render)
+
+    db = root / "database.db"
+    mapper_dir = root / "_mapper"
+    mapper_dir.mkdir()
+    rec = _run_sfm(db, image_dir, names, K, mapper_dir, num_threads, seed)
+    n_reg = rec.num_reg_images()
+    need = int(np.ceil(p.min_registered_fraction * len(names)))
+    if n_reg < need:
+        raise RuntimeError(f"SfM registered only {n_reg} of {len(names)} rendered images in {image_dir} "
+                           f"(need {need}); the example scene is not reconstructible with these settings")
+    sparse_dir = root / "sparse" / "0"
+    sparse_dir.mkdir(parents=True)
+    rec.write_binary(str(sparse_dir))
+    shutil.rmtree(mapper_dir)
+    t_total = time.perf_counter() - t0
+    meta["stats"] = dict(registered=n_reg, images=len(names), points3D=rec.num_points3D(),
+                         mean_track_length=float(rec.compute_mean_track_length()),
+                         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
+                         render_s=round(t_render, 2), total_s=round(t_total, 2))
+    # cameras.json last: its presence marks a complete example
+    tmp = gt_dir / "cameras.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(gt_dir / "cameras.json")
+    logger.info("example in %s: %s", root, meta["stats"])
+    return ExampleScene(root=root, sparse_dir=sparse_dir, image_dir=image_dir, gt_dir=gt_dir,
+                        gt_mesh=gt_dir / "mesh.ply", preset=preset, seed=seed, stats=meta["stats"])
+
+
+def run_example(out_dir, *, preset: str = "default", seed: int = 0, evaluate: bool = True,
+                **densify_options):
+    """Build the example in ``out_dir`` (reused if present) and densify it.
+
+    The densified output goes to ``out_dir/dense``. Returns ``(scene, result, metrics)``
+    where ``metrics`` is :func:`sfm_densify.evaluate.evaluate_output`'s dict (or None
+    if ``evaluate`` is False); it is also written to ``out_dir/dense/evaluation.json``.
+    """
+    from . import densify
+
+    scene = build_example(out_dir, preset=preset, seed=seed)
+    result = densify(scene.sparse_dir, scene.image_dir, Path(out_dir) / "dense", **densify_options)
+    metrics = None
+    if evaluate:
+        from .evaluate import evaluate_output
+
+        metrics = evaluate_output(scene, Path(result.out_dir))
+        (Path(result.out_dir) / "evaluation.json").write_text(json.dumps(metrics, indent=1))
+    return scene, result, metrics
