@@ -234,7 +234,7 @@ class ImageEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor, layer_idxs: Sequence[int]) -> list:
         b, _, h, w = x.shape
-        gh, gw = h // PATCH_SIZE, w // PATCH_SIZE
+        gh, gw = int(h) // PATCH_SIZE, int(w) // PATCH_SIZE  # python ints: fixed grid when traced
         t = self.patch_embed(x)
         t = torch.cat([self.cls_token.expand(b, -1, -1), t], dim=1)
         t = t + self.position_embedding(gh, gw)
@@ -416,6 +416,7 @@ class PointMapHead(nn.Module):
         return x + 0.1 * emb[None]
 
     def forward(self, features, out_h: int, out_w: int, prompts):
+        out_h, out_w = int(out_h), int(out_w)
         s = self.scratch
         lv = []
         for k, x in enumerate(features):
