@@ -103,11 +103,13 @@ class DepthAnythingV2Prior:
         if not outs:
             raise model.fail("no float output")
         self.output = outs[0]
-        if declared == "pointmap" or (_is_pointmap_shape(self.output) and not _is_single_map_shape(self.output)):
+        if declared == "pointmap":
+            raise model.fail("declared output kind 'pointmap'; the Depth Anything adapter takes disparity/depth")
+        if _is_pointmap_shape(self.output) and not _is_single_map_shape(self.output):
             raise model.fail(
-                f"output {self.output.name!r} is a point map, not a disparity/depth map"
-                " (a MoGe model? it needs the point-map adapter)"
-                if declared != "pointmap" else "declared output kind 'pointmap'; this adapter takes disparity/depth"
+                f"declared output kind {declared or 'disparity (default)'!r} but output {self.output.name!r} "
+                f"shape {list(self.output.shape)} is a point map (a MoGe model? declare "
+                f"sfm_densify.output_kind=pointmap)"
             )
         if not _is_single_map_shape(self.output):
             raise model.fail(

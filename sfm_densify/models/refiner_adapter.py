@@ -52,11 +52,11 @@ class LDCMRefiner:
     def __init__(self, model: OnnxModel, *, points_from: str = "network", keep_holes: bool = True,
                  max_pixels: Optional[int] = None):
         self.model = model
+        if model.meta("role") == "prior":
+            raise model.fail("this is a prior model, not a refiner; pass it as the prior model")
         kind = model.meta(META_OUTPUT_KIND)
         if kind is not None and kind.strip().lower() not in ("pointmap", "point_map", "points"):
             raise model.fail(f"declared output kind {kind!r}; a refiner must output a point map")
-        if model.meta("role") == "prior":
-            raise model.fail("this is a prior model, not a refiner; pass it as the prior model")
         missing = [n for n in REFINER_INPUTS if model.input(n) is None]
         if missing:
             raise model.fail(f"not an LDCM refiner: missing inputs {missing} (expected {list(REFINER_INPUTS)})")
