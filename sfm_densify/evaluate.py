@@ -1,0 +1,490 @@
+"""Evaluation of a densify output against the embedded example's ground truth.
+
+Protocol (issue 2, "Must show"):
+
+* **Frame alignment**: a Sim3 ``X_gt = s * R @ X_sfm + t`` fitted (Umeyama) from the
+  SfM camera centres to the ground-truth ones. Depth in SfM units times ``s`` is depth
+  in GT units (metres); points map through the whole Sim3.
+* **Depth**: per view, REL and delta1 over pixels where both ground truth and
+  prediction exist, coverage = share of ground-truth pixels that got a prediction
+  (:func:`sfm_densify.metrics.depth_metrics`); the table reports the mean over views.
+* **Reconstruction**: precision / recall / F-score (:func:`sfm_densify.metrics.fscore`)
+  of a point set mapped into the GT frame against points sampled densely (uniformly
+  by area) on the GT mesh and kept where at least one GT view sees them (the part of
+  the surface that can be reconstructed at all), at 1% and 2% of the diagonal of the
+  bounding box of that visible GT surface.
+
+Rows: the pipeline's ``OUT/fused.ply`` and depth maps; the SfM points alone (their
+3D points, and per view the sparse depth of its own observations); and a baseline of
+plain linear interpolation of each view's sparse depth (Delaunay, no extrapolation),
+fused with the same TSDF settings as the pipeline.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+
+from .metrics import depth_metrics, fscore, umeyama_sim3
+
+logger = logging.getLogger(__name__)
+
+#: F-score thresholds as fractions of the GT bounding-box diagonal.
+THRESHOLDS = (0.01, 0.02)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+@dataclass
+class Sim3:
+    """``X_gt = scale * R @ X_sfm + t``; ``rms`` = camera-centre residual (GT units)."""
+
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+    rms: float = float("nan")
+    n: int = 0
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """(N, 3) SfM-frame points -> (N, 3) GT-frame points."""
+        X = np.asarray(X, np.float64).reshape(-1, 3)
+        return self.scale * X @ self.R.T + self.t
+
+    def todict(self) -> dict:
+        return dict(scale=self.scale, R=self.R.tolist(), t=self.t.tolist(), rms=self.rms, n=self.n)
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """(3,) centre of a (3, 4) world->camera pose, in the world frame."""
+    P = np.asarray(cam_from_world, np.float64)
+    return -P[:, :3].T @ P[:, 3]
+
+
+def fit_sim3(sfm_poses: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray]) -> Sim3:
+    """Sim3 from SfM camera centres to GT camera centres over the images both have.
+
+    Parameters
+    ----------
+    sfm_poses, gt_poses : image name -> (3, 4) cam_from_world (SfM / GT frame).
+    """
+    names = sorted(set(sfm_poses) & set(gt_poses))
+    if len(names) < 3:
+        raise ValueError(f"need >= 3 images with both SfM and GT poses to fit a Sim3, got {len(names)}")
+    A = np.array([camera_center(sfm_poses[n]) for n in names])
+    B = np.array([camera_center(gt_poses[n]) for n in names])
+    s, R, t = umeyama_sim3(A, B)
+    rms = float(np.sqrt(np.mean(np.sum((s * A @ R.T + t - B) ** 2, 1))))
+    return Sim3(s, R, t, rms, len(names))
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """World points of the valid pixels of a z-depth map.
+
+    Parameters
+    ----------
+    depth : (H, W) z-depth, 0 / non-finite = none, in the pose's units.
+    K : (3, 3) pinhole intrinsics (COLMAP pixel convention, centres at +0.5).
+    cam_from_world : (3, 4) world->camera.
+
+    Returns
+    -------
+    (N, 3) float64 world-frame points.
+    """
+    depth = np.asarray(depth, np.float64)
+    rows, cols = np.nonzero(np.isfinite(depth) & (depth > 0))
+    z = depth[rows, cols]
+    xc = np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0] * z, (rows + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+    P = np.asarray(cam_from_world, np.float64)
+    return (xc - P[:, 3]) @ P[:, :3]
+
+
+# --------------------------------------------------------------------------- ground truth
+
+
+def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float,
+                seed: int = 0) -> np.ndarray:
+    """Points sampled uniformly by area on a triangle mesh, about one per ``spacing**2``.
+
+    Parameters
+    ----------
+    vertices : (V, 3); triangles : (F, 3) int; spacing : mean point spacing (same units).
+
+    Returns
+    -------
+    (N, 3) float64 points, deterministic in ``seed``.
+    """
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(triangles, np.int64)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    n = int(np.ceil(area.sum() / spacing**2))
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(F), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
+
+
+def visible_mask(points: np.ndarray, cameras: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 rel_tol: float = 0.01, abs_tol: float = 0.0) -> np.ndarray:
+    """Which points a set of depth cameras sees (inside the image, not occluded).
+
+    Parameters
+    ----------
+    points : (N, 3) world frame.
+    cameras : iterable of ``(K (3, 3), cam_from_world (3, 4), depth (H, W))`` with
+        z-depth in the points' units (0 = miss).
+    rel_tol, abs_tol : a point is seen when ``|z - depth[pixel]| <= rel_tol * z + abs_tol``.
+
+    Returns
+    -------
+    (N,) bool.
+    """
+    pts = np.asarray(points, np.float64)
+    seen = np.zeros(len(pts), bool)
+    for K, P, depth in cameras:
+        H, W = depth.shape
+        xc = pts @ P[:, :3].T + P[:, 3]
+        z = xc[:, 2]
+        front = z > 1e-9
+        u = np.full(len(pts), -1.0)
+        v = np.full(len(pts), -1.0)
+        u[front] = K[0, 0] * xc[front, 0] / z[front] + K[0, 2]
+        v[front] = K[1, 1] * xc[front, 1] / z[front] + K[1, 2]
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        idx = np.nonzero(inside)[0]
+        d = depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]
+        ok = (d > 0) & (np.abs(z[idx] - d) <= rel_tol * z[idx] + abs_tol)
+        seen[idx[ok]] = True
+    return seen
+
+
+@dataclass
+class GroundTruth:
+    """GT points for the reconstruction metrics (GT frame, metres)."""
+
+    points: np.ndarray  # (N, 3) visible mesh samples
+    diagonal: float  # of the bounding box of ``points``
+    mesh_diagonal: float  # of the whole GT mesh's bounding box
+    spacing: float
+
+
+def ground_truth_points(scene, spacing: Optional[float] = None, seed: int = 0) -> GroundTruth:
+    """Dense GT surface samples that the example's views see.
+
+    Parameters
+    ----------
+    scene : :class:`sfm_densify.example.ExampleScene`.
+    spacing : sample spacing in metres; default 1/10 of 1% of the GT mesh's
+        bounding-box diagonal (so well below the tightest F-score threshold).
+    """
+    mesh = scene.load_mesh()
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    mesh_diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    spacing = mesh_diag * 0.001 if spacing is None else float(spacing)
+    pts = sample_mesh(V, F, spacing, seed)
+    cams = scene.gt_cameras()
+    seen = visible_mask(pts, ((c["K"], c["cam_from_world"], scene.gt_depth(n)) for n, c in cams.items()),
+                        rel_tol=0.005, abs_tol=2 * spacing)
+    pts = pts[seen]
+    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    logger.info("GT: %d visible surface samples at %.4f m, diagonal %.3f m (mesh %.3f m)",
+                len(pts), spacing, diag, mesh_diag)
+    return GroundTruth(pts, diag, mesh_diag, spacing)
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+def linear_interpolation(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Piecewise-linear interpolation of sparse depth over the pixel grid (no extrapolation).
+
+    Parameters
+    ----------
+    uv : (N, 2) sub-pixel positions of the sparse points (COLMAP convention).
+    z : (N,) their depths (any units).
+    height, width : output size.
+
+    Returns
+    -------
+    (H, W) float32, evaluated at pixel centres inside the points' convex hull, 0 outside.
+    """
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    out = np.zeros((height, width), np.float32)
+    if len(z) < 3:
+        return out
+    cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    try:
+        f = LinearNDInterpolator(np.asarray(uv, np.float64), np.asarray(z, np.float64), fill_value=np.nan)
+    except QhullError:  # collinear points
+        return out
+    vals = f(cols, rows)
+    ok = np.isfinite(vals) & (vals > 0)
+    out[ok] = vals[ok]
+    return out
+
+
+def _sfm_views(sparse_dir):
+    from .scene import iter_views, read_reconstruction
+
+    rec = read_reconstruction(sparse_dir)
+    views = [v for v, _, _ in iter_views(rec) if v is not None]
+    return rec, views
+
+
+def sparse_and_linear_depths(sparse_dir) -> tuple[dict, dict, list]:
+    """Per view: the sparse depth of its own SfM observations and its linear interpolation.
+
+    Returns
+    -------
+    sparse : name -> (H, W) float32 SfM units; linear : name -> (H, W) float32 SfM units;
+    views : the :class:`sfm_densify.scene.View` list (SfM frame).
+    """
+    from .sparse import sparse_depth_for_view
+
+    rec, views = _sfm_views(sparse_dir)
+    sparse, linear = {}, {}
+    for v in views:
+        sd = sparse_depth_for_view(rec, v)
+        sparse[v.name] = sd.depth
+        linear[v.name] = linear_interpolation(sd.uv, sd.z, v.height, v.width)
+    return sparse, linear, views
+
+
+def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
+                weight_thresholds: Iterable[float], *, voxel_size: Optional[float] = None,
+                device: str = "cpu") -> dict[float, np.ndarray]:
+    """TSDF-fuse depth maps with the pipeline's settings; extract at several weight thresholds.
+
+    Parameters
+    ----------
+    depths : image name -> (H, W) float32 z-depth, SfM units, 0 = none.
+    views : :class:`sfm_densify.scene.View` list (their K and cam_from_world, SfM frame).
+    sparse_dir : the model (its depth statistics pick voxel, truncation and depth_max
+        exactly as :func:`sfm_densify.densify` does).
+    weight_thresholds : extraction thresholds (accumulated weight, ~ views agreeing).
+
+    Returns
+    -------
+    threshold -> (N, 3) fused surface points, SfM frame.
+    """
+    from .fusion import TSDFFusion, fusion_params_from_stats
+    from .scene import read_reconstruction, scene_depth_statistics
+
+    stats = scene_depth_statistics(read_reconstruction(sparse_dir))
+    params = fusion_params_from_stats(stats, voxel_size=voxel_size)
+    tsdf = TSDFFusion(params, device=device)
+    for v in views:
+        d = depths.get(v.name)
+        if d is None or not np.any(d > 0):
+            continue
+        tsdf.integrate(d, None, v.K, v.cam_from_world)
+    out = {}
+    for wt in weight_thresholds:
+        mesh = tsdf.mesh(weight_threshold=float(wt))
+        out[float(wt)] = np.asarray(mesh.vertices, np.float64)
+    return out
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
+                          fractions: Iterable[float] = THRESHOLDS) -> dict:
+    """Precision / recall / F at each fraction of the GT diagonal.
+
+    Parameters
+    ----------
+    points_gt : (N, 3) points already in the GT frame (metres).
+
+    Returns
+    -------
+    dict ``{"n_points": N, "1%": {"threshold_m", "precision", "recall", "fscore"}, ...}``.
+    """
+    out = {"n_points": int(len(points_gt))}
+    for f in fractions:
+        fs = fscore(points_gt, gt.points, f * gt.diagonal)
+        out[f"{100 * f:g}%"] = dict(threshold_m=fs.threshold, precision=fs.precision,
+                                    recall=fs.recall, fscore=fs.fscore)
+    return out
+
+
+def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3) -> dict:
+    """Per-view and mean depth metrics of SfM-unit depth maps against GT.
+
+    Parameters
+    ----------
+    depths : image name -> (H, W) z-depth in SfM units (0 = none), on the GT pixel grid.
+    sim3 : SfM -> GT similarity; depths are multiplied by ``sim3.scale``.
+
+    Returns
+    -------
+    dict with ``per_view`` (name -> :func:`depth_metrics`) and mean ``rel``, ``delta1``,
+    ``coverage`` over the views that have GT (a view without any prediction counts
+    coverage 0 and is left out of REL / delta1).
+    """
+    per_view = {}
+    for name in scene.image_names():
+        gt = scene.gt_depth(name)
+        pred = depths.get(name)
+        if pred is None:
+            pred = np.zeros_like(gt)
+        if pred.shape != gt.shape:
+            raise ValueError(f"depth of {name} is {pred.shape}, ground truth is {gt.shape}; "
+                             "evaluation needs the views at their native (undistorted) size")
+        per_view[name] = depth_metrics(np.asarray(pred, np.float64) * sim3.scale, gt)
+    vals = list(per_view.values())
+    rel = [m["rel"] for m in vals if m["n"] > 0]
+    d1 = [m["delta1"] for m in vals if m["n"] > 0]
+    return dict(per_view=per_view, rel=float(np.mean(rel)) if rel else float("nan"),
+                delta1=float(np.mean(d1)) if d1 else float("nan"),
+                coverage=float(np.mean([m["coverage"] for m in vals])))
+
+
+def load_output_depths(out_dir, names: Iterable[str]) -> dict[str, np.ndarray]:
+    """``OUT/depth/<name>.npy`` for each name that has one (SfM units, 0 = none)."""
+    out = {}
+    for n in names:
+        p = Path(out_dir) / "depth" / f"{n}.npy"
+        if p.exists():
+            out[n] = np.load(p)
+    return out
+
+
+def load_points(ply) -> np.ndarray:
+    """(N, 3) float64 points of a PLY point cloud (or mesh vertices)."""
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(ply))
+    return np.asarray(pcd.points, np.float64)
+
+
+class Evaluator:
+    """Caches what all rows share: the Sim3, the GT samples, the SfM views and baselines.
+
+    Parameters
+    ----------
+    scene : :class:`sfm_densify.example.ExampleScene`.
+    """
+
+    def __init__(self, scene, gt_spacing: Optional[float] = None):
+        self.scene = scene
+        rec, self.views = _sfm_views(scene.sparse_dir)
+        self.rec = rec
+        gt_cams = scene.gt_cameras()
+        self.sim3 = fit_sim3({v.name: v.cam_from_world for v in self.views},
+                             {n: c["cam_from_world"] for n, c in gt_cams.items()})
+        self.gt = ground_truth_points(scene, gt_spacing)
+        logger.info("Sim3 SfM->GT: scale %.5f, centre rms %.2e m over %d cameras",
+                    self.sim3.scale, self.sim3.rms, self.sim3.n)
+        self._baselines = None
+
+    def header(self) -> dict:
+        return dict(sim3=self.sim3.todict(), gt_diagonal_m=self.gt.diagonal,
+                    gt_mesh_diagonal_m=self.gt.mesh_diagonal, gt_points=int(len(self.gt.points)),
+                    gt_spacing_m=self.gt.spacing,
+                    thresholds_m={f"{100 * f:g}%": f * self.gt.diagonal for f in THRESHOLDS},
+                    registered_views=len(self.views), gt_views=len(self.scene.image_names()))
+
+    def row(self, depths: dict[str, np.ndarray], points_sfm: np.ndarray) -> dict:
+        """Depth and reconstruction scores of one method (SfM units / SfM frame inputs)."""
+        d = depth_scores(depths, self.scene, self.sim3)
+        r = reconstruction_scores(self.sim3.apply(points_sfm), self.gt)
+        return dict(rel=d["rel"], delta1=d["delta1"], coverage=d["coverage"], **r,
+                    per_view=d["per_view"])
+
+    def baselines(self):
+        if self._baselines is None:
+            self._baselines = sparse_and_linear_depths(self.scene.sparse_dir)[:2]
+        return self._baselines
+
+    def sfm_row(self) -> dict:
+        sparse, _ = self.baselines()
+        pts = np.array([p.xyz for p in self.rec.points3D.values()], np.float64)
+        return self.row(sparse, pts)
+
+    def linear_rows(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
+        _, linear = self.baselines()
+        fused = fuse_depths(linear, self.views, self.scene.sparse_dir, weight_thresholds)
+        dep = depth_scores(linear, self.scene, self.sim3)
+        out = {}
+        for wt, pts in fused.items():
+            out[wt] = dict(rel=dep["rel"], delta1=dep["delta1"], coverage=dep["coverage"],
+                           **reconstruction_scores(self.sim3.apply(pts), self.gt))
+        return out
+
+    def output_row(self, out_dir) -> dict:
+        """Scores of a densify output folder (its depth maps and ``fused.ply``)."""
+        out_dir = Path(out_dir)
+        depths = load_output_depths(out_dir, self.scene.image_names())
+        if not depths:
+            raise FileNotFoundError(f"{out_dir / 'depth'}: no depth map of any example view")
+        pts = load_points(out_dir / "fused.ply") if (out_dir / "fused.ply").exists() else np.zeros((0, 3))
+        return self.row(depths, pts)
+
+    def output_sweep(self, out_dir, weight_thresholds: Iterable[float]) -> dict[float, dict]:
+        """Re-fuse an output's depth maps at several extraction thresholds (depth scores are shared)."""
+        depths = load_output_depths(out_dir, self.scene.image_names())
+        fused = fuse_depths(depths, self.views, self.scene.sparse_dir, weight_thresholds)
+        return {wt: reconstruction_scores(self.sim3.apply(p), self.gt) for wt, p in fused.items()}
+
+
+def evaluate_output(scene, out_dir, *, weight_threshold: Optional[float] = None,
+                    per_view: bool = False) -> dict:
+    """Full table for a densify output folder against an example's GT.
+
+    Parameters
+    ----------
+    scene : :class:`sfm_densify.example.ExampleScene`.
+    out_dir : the densify output (``depth/<name>.npy`` in SfM units, ``fused.ply``).
+    weight_threshold : TSDF extraction threshold for the linear-interpolation baseline;
+        default: the one the output's ``report.json`` says it used (else 2.0).
+    per_view : keep the per-view depth metrics in the result.
+
+    Returns
+    -------
+    dict with the header (Sim3, GT diagonal, thresholds in metres) and ``rows``:
+    ``pipeline``, ``linear``, ``sfm_points`` each with ``rel``, ``delta1``,
+    ``coverage``, ``n_points`` and ``"1%"`` / ``"2%"`` precision / recall / fscore.
+    """
+    import json
+
+    out_dir = Path(out_dir)
+    if weight_threshold is None:
+        weight_threshold = 2.0
+        rp = out_dir / "report.json"
+        if rp.exists():
+            rep = json.loads(rp.read_text())
+            weight_threshold = rep.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0)
+    ev = Evaluator(scene)
+    rows = dict(pipeline=ev.output_row(out_dir), linear=ev.linear_rows([weight_threshold])[float(weight_threshold)],
+                sfm_points=ev.sfm_row())
+    if not per_view:
+        for r in rows.values():
+            r.pop("per_view", None)
+    return dict(**ev.header(), weight_threshold=float(weight_threshold), rows=rows)
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Plain-text table: method | REL | delta1 | coverage | P/R/F @1% | P/R/F @2% | points."""
+    head = (f"{'method':<22} {'REL':>7} {'d1':>6} {'cov':>6} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} |"
+            f" {'P@2%':>6} {'R@2%':>6} {'F@2%':>6} | {'points':>8}")
+    lines = [head, "-" * len(head)]
+    for name, r in rows.items():
+        a, b = r["1%"], r["2%"]
+
+        def f(x):
+            return f"{x:6.3f}" if x == x else "   nan"
+
+        lines.append(f"{name:<22} {r['rel']:7.4f} {f(r['delta1'])} {f(r['coverage'])} | "
+                     f"{f(a['precision'])} {f(a['recall'])} {f(a['fscore'])} | "
+                     f"{f(b['precision'])} {f(b['recall'])} {f(b['fscore'])} | {r['n_points']:>8d}")
+    return "\n".join(lines)
