@@ -1,0 +1,62 @@
+"""End to end on the tiny embedded example: render -> pycolmap SfM -> densify -> score vs GT.
+
+Thresholds were measured on the tiny preset (seed 0) with the default pipeline
+(weight_threshold 2): F@2% = 0.69, P@2% = 0.92, mean per-view REL = 0.094; they are set
+with margin so that small changes of the SfM (thread scheduling) do not flip them.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+import sfm_densify
+from sfm_densify.evaluate import Evaluator
+
+F2_MIN = 0.55
+P2_MIN = 0.80
+REL_MAX = 0.15
+COVERAGE_MIN = 0.9
+
+
+@pytest.fixture(scope="module")
+def densified(tiny_example, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_dense")
+    result = sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, out, progress=False)
+    return result
+
+
+@pytest.fixture(scope="module")
+def evaluator(tiny_example):
+    return Evaluator(tiny_example)
+
+
+def test_sfm_registered_every_view_in_the_gt_frame(tiny_example, evaluator):
+    assert tiny_example.stats["registered"] == 8
+    assert evaluator.sim3.n == 8
+    # camera centres agree with GT after the Sim3 to well under 1 cm (scene ~ 10 m)
+    assert evaluator.sim3.rms < 0.01
+    # the known PINHOLE camera was kept fixed
+    rec = tiny_example.load_reconstruction()
+    (cam,) = rec.cameras.values()
+    K = tiny_example.gt_cameras()["view_000.png"]["K"]
+    np.testing.assert_allclose(cam.params, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
+
+def test_outputs_written(densified, tiny_example):
+    out = densified.out_dir
+    assert (out / "fused.ply").exists() and (out / "mesh.ply").exists()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["totals"]["done"] == 8
+    for name in tiny_example.image_names():
+        d = np.load(out / "depth" / f"{name}.npy")
+        assert d.dtype == np.float32 and d.shape == tiny_example.gt_depth(name).shape
+
+
+def test_fscore_and_depth_against_ground_truth(densified, evaluator):
+    row = evaluator.output_row(densified.out_dir)
+    print({k: row[k] for k in ("rel", "delta1", "coverage", "1%", "2%", "n_points")})
+    assert row["2%"]["fscore"] > F2_MIN
+    assert row["2%"]["precision"] > P2_MIN
+    assert row["rel"] < REL_MAX
+    assert row["coverage"] > COVERAGE_MIN
