@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -87,8 +88,9 @@ def example_inputs(height: int, width: int, *, seed: int = 0, density: float = 0
 
 
 def _check_size(height: int, width: int) -> None:
-    if height % 14 or width % 14 or height < 28 or width < 28:
-        raise ValueError(f"height and width must be multiples of 14 and >= 28, got {height}x{width}")
+    # multiples of the ViT patch; >= 56 so the depth encoder's stride-32 stage has a pixel
+    if height % 14 or width % 14 or height < 56 or width < 56:
+        raise ValueError(f"height and width must be multiples of 14 and >= 56, got {height}x{width}")
 
 
 def build_model(checkpoint, config: str = "vitb", *, height: int, width: int, seed: int = 0):
@@ -162,7 +164,8 @@ def export_ldcm_onnx(
     if dynamic_batch:
         dyn = {n: {0: "batch"} for n in (*REFINER_INPUTS, REFINER_OUTPUT)}
     logger.info("exporting LDCM %s at %dx%d, opset %d -> %s", config, height, width, opset, out_path)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about fixed sizes: intended (static export)
         torch.onnx.export(
             model,
             args,
