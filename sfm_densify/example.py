@@ -547,6 +547,19 @@ def _run_sfm(db: Path, image_dir: Path, names: list[str], K: np.ndarray, out: Pa
     """SIFT + exhaustive matching + incremental mapping with fixed PINHOLE intrinsics."""
     import pycolmap
 
+    # COLMAP's own log is very chatty; keep it to warnings unless we log at DEBUG
+    old_level = pycolmap.logging.minloglevel
+    if not logger.isEnabledFor(logging.DEBUG):
+        pycolmap.logging.minloglevel = 1
+    try:
+        return _run_sfm_quiet(db, image_dir, names, K, out, num_threads, seed)
+    finally:
+        pycolmap.logging.minloglevel = old_level
+
+
+def _run_sfm_quiet(db, image_dir, names, K, out, num_threads, seed):
+    import pycolmap
+
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     reader.camera_params = ",".join(f"{x:.10g}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))

@@ -1,0 +1,123 @@
+"""Benchmark on the embedded example: default pipeline vs linear interpolation vs SfM points.
+
+Usage::
+
+    python bench/bench_example.py [OUT_DIR] [--preset default|tiny] [--seed 0]
+                                  [--weight-threshold 2] [--sweep 1,2,3,4,6]
+
+Builds (or reuses) the example in ``OUT_DIR/scene`` (default ``./runs/example``),
+densifies it into ``OUT_DIR/dense`` (resumed if already there) and prints
+
+1. the table: rows = default pipeline, linear interpolation of the sparse depth
+   (fused with the same TSDF settings), SfM points; columns = mean per-view REL,
+   delta1, coverage, precision / recall / F at 1% and 2% of the GT diagonal;
+2. a sweep of the TSDF extraction weight threshold: the pipeline's depth maps (and
+   the baseline's) re-fused once and extracted at each threshold.
+
+Everything is also written to ``OUT_DIR/bench.json``. See
+:mod:`sfm_densify.evaluate` for the protocol.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sfm_densify.evaluate import Evaluator, format_table  # noqa: E402
+from sfm_densify.example import build_example  # noqa: E402
+
+logger = logging.getLogger("bench_example")
+
+
+def _sweep_table(sweep: dict[str, dict[float, dict]]) -> str:
+    head = (f"{'method':<10} {'wt':>4} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} | "
+            f"{'P@2%':>6} {'R@2%':>6} {'F@2%':>6} | {'points':>8}")
+    lines = [head, "-" * len(head)]
+    for method, rows in sweep.items():
+        for wt, r in sorted(rows.items()):
+            a, b = r["1%"], r["2%"]
+            lines.append(f"{method:<10} {wt:4g} | {a['precision']:6.3f} {a['recall']:6.3f} {a['fscore']:6.3f} | "
+                         f"{b['precision']:6.3f} {b['recall']:6.3f} {b['fscore']:6.3f} | {r['n_points']:8d}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("out_dir", nargs="?", default="runs/example", type=Path)
+    ap.add_argument("--preset", default="default", choices=("default", "tiny"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--weight-threshold", type=float, default=None,
+                    help="TSDF extraction weight for the main table (default: densify's default)")
+    ap.add_argument("--sweep", default="1,1.5,2,3,4,6",
+                    help="comma-separated extraction weight thresholds to sweep ('' = none)")
+    ap.add_argument("--overwrite", action="store_true", help="rebuild the example and redo densify")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s: %(message)s")
+
+    import sfm_densify
+
+    timings = {}
+    t0 = time.perf_counter()
+    scene = build_example(args.out_dir / "scene", preset=args.preset, seed=args.seed,
+                          overwrite=args.overwrite)
+    timings["example_s"] = time.perf_counter() - t0
+    opts = {}
+    if args.weight_threshold is not None:
+        opts["weight_threshold"] = args.weight_threshold
+    t0 = time.perf_counter()
+    result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, args.out_dir / "dense",
+                                 overwrite=args.overwrite, progress=args.verbose, **opts)
+    timings["densify_s"] = time.perf_counter() - t0
+    wt = float(result.report.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0))
+
+    t0 = time.perf_counter()
+    ev = Evaluator(scene)
+    hdr = ev.header()
+    rows = {
+        "default pipeline": ev.output_row(result.out_dir),
+        "linear interpolation": ev.linear_rows([wt])[wt],
+        "SfM points": ev.sfm_row(),
+    }
+    sweep_wts = [float(x) for x in args.sweep.split(",") if x.strip()]
+    sweep = {}
+    if sweep_wts:
+        sweep["pipeline"] = ev.output_sweep(result.out_dir, sweep_wts)
+        sweep["linear"] = {w: {k: v for k, v in r.items() if k in ("1%", "2%", "n_points")}
+                           for w, r in ev.linear_rows(sweep_wts).items()}
+    timings["evaluate_s"] = time.perf_counter() - t0
+
+    print(f"example: {scene.root} (preset {args.preset}, seed {args.seed}); SfM: "
+          f"{scene.stats.get('registered')}/{scene.stats.get('images')} images, "
+          f"{scene.stats.get('points3D')} points, reprojection error "
+          f"{scene.stats.get('mean_reprojection_error', float('nan')):.3f} px")
+    print(f"Sim3 SfM->GT: scale {hdr['sim3']['scale']:.5f} m/unit, camera-centre rms "
+          f"{hdr['sim3']['rms'] * 1000:.2f} mm over {hdr['sim3']['n']} cameras")
+    print(f"GT: {hdr['gt_points']} visible surface samples, diagonal {hdr['gt_diagonal_m']:.3f} m; "
+          f"thresholds 1% = {hdr['thresholds_m']['1%']:.4f} m, 2% = {hdr['thresholds_m']['2%']:.4f} m")
+    print(f"TSDF extraction weight threshold: {wt:g}; voxel "
+          f"{result.report.get('totals', {}).get('fusion', {}).get('voxel_size', float('nan')):.4f} SfM units\n")
+    print(format_table(rows))
+    if sweep:
+        print("\nTSDF extraction weight threshold sweep (same depth maps, re-fused):")
+        print(_sweep_table(sweep))
+    print("\ntimings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+
+    for r in rows.values():
+        r.pop("per_view", None)
+    out = dict(header=hdr, weight_threshold=wt, rows=rows,
+               sweep={m: {str(k): v for k, v in s.items()} for m, s in sweep.items()},
+               timings=timings, densify_totals=result.report.get("totals", {}))
+    (args.out_dir / "bench.json").write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
