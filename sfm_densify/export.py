@@ -25,7 +25,7 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -89,20 +89,59 @@ def write_png_scale(out_dir: Path, depth_unit: float, units: str) -> None:
     })
 
 
-def write_point_cloud(path: Path | str, pcd) -> None:
-    import open3d as o3d
+def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
+               colors: Optional[np.ndarray] = None, triangles: Optional[np.ndarray] = None) -> bytes:
+    """Binary little-endian PLY of points or a triangle mesh.
 
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-            raise OSError(f"{path}: Open3D could not write the point cloud")
+    Parameters
+    ----------
+    vertices : (N, 3) float, written as float32.
+    normals : (N, 3) float or None.
+    colors : (N, 3) float in [0, 1] or None, written as uint8 RGB.
+    triangles : (M, 3) int vertex indices or None (a point cloud).
+    """
+    v = np.asarray(vertices, dtype="<f4").reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    cols = [v]
+    if normals is not None and len(normals) == len(v):
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+        cols.append(np.asarray(normals, dtype="<f4").reshape(-1, 3))
+    rec = np.zeros(len(v), dtype=fields + ([("red", "u1"), ("green", "u1"), ("blue", "u1")]
+                                         if colors is not None and len(colors) == len(v) else []))
+    flat = np.concatenate(cols, axis=1) if cols else np.zeros((len(v), 0))
+    for i, (name, _) in enumerate(fields):
+        rec[name] = flat[:, i]
+    if colors is not None and len(colors) == len(v):
+        c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
+        rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    ply_type = {"<f4": "float", "|u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
+    header += [f"property {ply_type[t]} {n}" for n, t in rec.dtype.descr]
+    body = rec.tobytes()
+    if triangles is not None:
+        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        header += [f"element face {len(t)}", "property list uchar int vertex_indices"]
+        faces = np.zeros(len(t), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        faces["n"] = 3
+        faces["i"] = t
+        body += faces.tobytes()
+    header.append("end_header")
+    return ("\n".join(header) + "\n").encode("ascii") + body
+
+
+def write_point_cloud(path: Path | str, pcd) -> None:
+    """Write a legacy Open3D point cloud (points, normals, colours) as binary PLY."""
+    write_bytes(path, encode_ply(np.asarray(pcd.points),
+                                 normals=np.asarray(pcd.normals) if pcd.has_normals() else None,
+                                 colors=np.asarray(pcd.colors) if pcd.has_colors() else None))
 
 
 def write_mesh(path: Path | str, mesh) -> None:
-    import open3d as o3d
-
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
-            raise OSError(f"{path}: Open3D could not write the mesh")
+    """Write a legacy Open3D triangle mesh (vertices, normals, colours, faces) as binary PLY."""
+    write_bytes(path, encode_ply(
+        np.asarray(mesh.vertices), triangles=np.asarray(mesh.triangles),
+        normals=np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
+        colors=np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
 
 
 def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:

@@ -31,8 +31,8 @@ class FusionParams:
     voxel_size : edge of one voxel.
     trunc_voxels : truncation distance in voxels (SDF truncation = trunc_voxels * voxel_size).
     depth_max : depths beyond this are not integrated.
-    weight_threshold : minimum accumulated weight (about the number of views that saw
-        a surface) for a surface to be extracted.
+    weight_threshold : a surface is extracted where the accumulated weight (the number
+        of views that saw it, each adding 1) is strictly above this.
     block_resolution : voxels per block edge.
     """
 
@@ -75,6 +75,34 @@ def fusion_params_from_stats(
         depth_max = stats["p98_depth"] * 1.5 * scale
     return FusionParams(voxel_size=float(voxel_size), depth_max=float(depth_max),
                         weight_threshold=float(weight_threshold))
+
+
+def canonical_mesh(mesh):
+    """The same mesh with vertices and triangles in a fixed order.
+
+    Open3D's parallel marching cubes emits vertices in an order that varies from run
+    to run; sorting them (by position, then colour) and the triangles makes the
+    output files identical for identical input.
+    """
+    import open3d as o3d
+
+    v = np.asarray(mesh.vertices)
+    c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
+    t = np.asarray(mesh.triangles)
+    keys = np.concatenate([v, c], axis=1)
+    order = np.lexsort(keys.T[::-1]) if len(v) else np.zeros(0, int)
+    rank = np.empty(len(v), dtype=np.int64)
+    rank[order] = np.arange(len(v))
+    t = rank[t] if len(t) else t.reshape(0, 3)
+    # rotate each triangle to start at its smallest index (keeps orientation), then sort
+    shift = np.argmin(t, axis=1) if len(t) else np.zeros(0, int)
+    t = np.stack([t[np.arange(len(t)), (shift + k) % 3] for k in range(3)], axis=1) if len(t) else t
+    t = t[np.lexsort(t.T[::-1])] if len(t) else t
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[order]),
+                                    o3d.utility.Vector3iVector(t.astype(np.int32)))
+    if c.shape[1]:
+        out.vertex_colors = o3d.utility.Vector3dVector(c[order])
+    return out
 
 
 def _device(device: str):
@@ -148,7 +176,9 @@ class TSDFFusion:
     def mesh(self, weight_threshold: Optional[float] = None):
         """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex colours and normals."""
         wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
-        mesh = self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy()
+        mesh = canonical_mesh(self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy())
+        if len(mesh.vertices) == 0:
+            logger.warning("no surface has a TSDF weight above %.3g: the mesh is empty", wt)
         mesh.compute_vertex_normals()
         return mesh
 

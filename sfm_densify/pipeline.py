@@ -174,8 +174,10 @@ def _make_refiner(options: dict) -> Refiner:
 
 def _run_signature(options: dict, sparse_dir: Path, image_dir: Path) -> dict:
     sig = {k: (str(options[k]) if isinstance(options[k], Path) else options[k]) for k in _DEPTH_OPTIONS}
-    for k in ("prior", "refiner"):
-        if not isinstance(sig[k], (str, type(None))):
+    for k, none_name in (("prior", "guided"), ("refiner", "none")):
+        if sig[k] is None:
+            sig[k] = none_name
+        elif not isinstance(sig[k], str):
             sig[k] = getattr(sig[k], "name", type(sig[k]).__name__)
     sig["sparse_dir"] = str(Path(sparse_dir).resolve())
     sig["image_dir"] = str(Path(image_dir).resolve())

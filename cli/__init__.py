@@ -1,0 +1,1 @@
+"""The sfm-densify command line (click)."""

@@ -1,0 +1,80 @@
+"""TSDF fusion of known geometry."""
+
+import numpy as np
+import pytest
+
+from sfm_densify.fusion import FusionParams, TSDFFusion, fusion_params_from_stats
+
+
+def _look_at_box_views():
+    """Cameras on a ring around the origin looking at it, radius 3."""
+    poses = []
+    for a in np.deg2rad([0, 90, 180, 270]):
+        c = np.array([3 * np.sin(a), 0.0, -3 * np.cos(a)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+        poses.append(np.hstack([R, (-R @ c)[:, None]]))
+    return poses
+
+
+def _box_depth(K, T, w, h, half):
+    """Ray-cast camera z of an axis-aligned cube of half-size ``half`` at the origin."""
+    R, t = T[:, :3], T[:, 3]
+    c = -R.T @ t
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    d = d_cam @ R
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - c) / d
+        t2 = (half - c) / d
+    tmin = np.max(np.minimum(t1, t2), -1)
+    tmax = np.min(np.maximum(t1, t2), -1)
+    hit = (tmax >= tmin) & (tmin > 0)
+    return np.where(hit, tmin, 0.0).astype(np.float32)  # camera z = ray parameter (z of d_cam is 1)
+
+
+def test_plane_is_recovered_at_its_depth():
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    f = TSDFFusion(FusionParams(voxel_size=0.02, depth_max=5, weight_threshold=0.5), "cpu")
+    f.integrate(np.full((60, 80), 2.0, np.float32), np.full((60, 80, 3), 200, np.uint8), K,
+                np.hstack([np.eye(3), np.zeros((3, 1))]))
+    pcd = f.point_cloud()
+    p = np.asarray(pcd.points)
+    assert len(p) > 1000
+    np.testing.assert_allclose(p[:, 2], 2.0, atol=0.01)  # half a voxel
+    # the extent matches the frustum at z = 2: x in [-0.8, 0.8], y in [-0.6, 0.6]
+    assert abs(p[:, 0].min() + 0.8) < 0.06 and abs(p[:, 0].max() - 0.8) < 0.06
+    assert abs(p[:, 1].min() + 0.6) < 0.06 and abs(p[:, 1].max() - 0.6) < 0.06
+    np.testing.assert_allclose(np.asarray(pcd.colors), 200 / 255, atol=1e-3)
+    assert np.abs(np.abs(np.asarray(pcd.normals)[:, 2]) - 1).max() < 1e-3
+
+
+def test_box_from_four_views():
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    half, vs = 0.5, 0.02
+    f = TSDFFusion(FusionParams(voxel_size=vs, depth_max=10, weight_threshold=0.5), "cpu")
+    for T in _look_at_box_views():
+        f.integrate(_box_depth(K, T, 160, 120, half), None, K, T)
+    p = np.asarray(f.point_cloud().points)
+    # every point lies on the cube's surface: max |coordinate| = half
+    dist = np.abs(np.abs(p).max(1) - half)
+    assert len(p) > 5000
+    # faces are exact; the silhouette rims overhang by about a voxel
+    assert np.median(dist) < 1e-3 and np.percentile(dist, 80) < vs / 2 and np.percentile(dist, 99.5) < 2 * vs
+    # the four side faces are all there
+    for axis, sign in [(0, 1), (0, -1), (2, 1), (2, -1)]:
+        assert np.sum(np.abs(p[:, axis] - sign * half) < vs) > 500
+
+
+def test_params_follow_sfm_units():
+    stats = dict(median_depth=50.0, p98_depth=80.0, median_focal=500.0, extent=100.0)
+    p = fusion_params_from_stats(stats)
+    assert p.voxel_size == pytest.approx(50.0 / 500.0 * 2.0)
+    assert p.depth_max == pytest.approx(120.0)
+    pm = fusion_params_from_stats(stats, scale=0.01)  # 1 SfM unit = 1 cm
+    assert pm.voxel_size == pytest.approx(p.voxel_size * 0.01)
+    with pytest.raises(ValueError, match="voxel_size"):
+        FusionParams(voxel_size=float("nan"))

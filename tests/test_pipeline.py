@@ -1,0 +1,200 @@
+"""The pipeline on analytic COLMAP projects: depth against ground truth, bad input, resume."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+import sfm_densify
+from scenes import plane_depth, plane_project
+from sfm_densify.pipeline import DensifyError
+from sfm_densify.refine import PassThroughRefiner
+from sfm_densify.scene import SceneError, iter_views, read_reconstruction
+
+
+def _gt(project, name):
+    rec = read_reconstruction(project.sparse_dir)
+    view = [v for v, n, _ in iter_views(rec) if n == name][0]
+    return view, plane_depth(view.K, view.cam_from_world, view.width, view.height, project.plane_z)
+
+
+@pytest.fixture
+def plane(tmp_path):
+    return plane_project(tmp_path / "scene", model="SIMPLE_RADIAL")
+
+
+def test_plane_depth_and_outputs(plane, tmp_path):
+    out = tmp_path / "out"
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, holdout_fraction=0.1)
+    assert res.report["totals"]["done"] == len(plane.names)
+    for name in plane.names:
+        view, gt = _gt(plane, name)
+        d = np.load(res.depth_path(name))
+        assert d.dtype == np.float32 and d.shape == (view.height, view.width)
+        m = d > 0
+        assert m.mean() > 0.99
+        assert np.median(np.abs(d[m] / gt[m] - 1)) < 1e-3
+        assert np.abs(d[m] / gt[m] - 1).max() < 0.02
+        # the 16-bit PNG holds the same depth at its documented quantum
+        import cv2
+        png = cv2.imread(str(out / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        unit = json.loads((out / "depth" / "png_scale.json").read_text())["depth_unit"]
+        assert png.dtype == np.uint16
+        np.testing.assert_allclose(png * unit, d, atol=unit)
+    # output cameras: a COLMAP model of undistorted PINHOLE views with the same poses
+    rec_out = pycolmap.Reconstruction(str(out / "sparse"))
+    assert {c.model.name for c in rec_out.cameras.values()} == {"PINHOLE"}
+    assert rec_out.num_images() == len(plane.names)
+    # fused points lie on the plane z = 5
+    import open3d as o3d
+    pts = np.asarray(o3d.io.read_point_cloud(str(res.fused_ply)).points)
+    assert len(pts) > 500
+    assert np.percentile(np.abs(pts[:, 2] - plane.plane_z), 95) < res.report["totals"]["fusion"]["voxel_size"]
+    assert res.mesh_ply.exists()
+    held = res.report["totals"]["heldout"]
+    assert held["predicted"] > 20 and held["rel"] < 0.01 and held["delta1"] == 1.0
+
+
+def test_scale_gives_metres(plane, tmp_path):
+    a = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "a", progress=False, mesh=False)
+    b = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "b", progress=False, mesh=False,
+                            scale=0.25)
+    da, db = np.load(a.depth_path(plane.names[0])), np.load(b.depth_path(plane.names[0]))
+    np.testing.assert_allclose(db, da * 0.25, rtol=1e-6)
+    assert b.report["units"] == "metres"
+    cams = json.loads((tmp_path / "b" / "cameras.json").read_text())
+    ca = json.loads((tmp_path / "a" / "cameras.json").read_text())
+    n = plane.names[1]
+    np.testing.assert_allclose(np.array(cams[n]["cam_from_world"])[:, 3], np.array(ca[n]["cam_from_world"])[:, 3] * 0.25)
+
+
+def test_same_input_same_output(plane, tmp_path):
+    a = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "a", progress=False)
+    b = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "b", progress=False)
+    for name in plane.names:
+        assert np.load(a.depth_path(name)).tobytes() == np.load(b.depth_path(name)).tobytes()
+    assert a.fused_ply.read_bytes() == b.fused_ply.read_bytes()
+    assert a.mesh_ply.read_bytes() == b.mesh_ply.read_bytes()
+
+
+def test_missing_and_corrupt_images_are_skipped(plane, tmp_path):
+    os.remove(plane.image_dir / plane.names[0])
+    (plane.image_dir / plane.names[1]).write_bytes(b"not an image at all")
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "out", progress=False)
+    v = res.views
+    assert v[plane.names[0]]["skipped"] and "image file not found" in v[plane.names[0]]["reason"]
+    assert plane.names[0] in v[plane.names[0]]["reason"]
+    assert v[plane.names[1]]["skipped"] and "cannot decode" in v[plane.names[1]]["reason"]
+    assert res.report["totals"]["done"] == len(plane.names) - 2
+    assert not res.depth_path(plane.names[0]).exists()
+
+
+def test_views_with_too_few_points_are_skipped(tmp_path):
+    p = plane_project(tmp_path / "s", n_points=400)
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    # leave image 1 with one observation and image 2 with none
+    for image_id, keep in ((1, 1), (2, 0)):
+        im = rec.images[image_id]
+        obs = [i for i, q in enumerate(im.points2D) if q.has_point3D()]
+        for i in obs[keep:]:
+            rec.delete_observation(image_id, i)
+    rec.write_binary(str(p.sparse_dir))
+    res = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False)
+    assert res.views[p.names[0]]["skipped"] and res.views[p.names[0]]["sparse_points"] == 1
+    assert res.views[p.names[1]]["skipped"] and "0 SfM point" in res.views[p.names[1]]["reason"]
+    assert res.report["totals"]["done"] == len(p.names) - 2
+
+
+def test_nan_in_model(tmp_path):
+    p = plane_project(tmp_path / "s")
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    pid = next(iter(rec.points3D.keys()))
+    rec.points3D[pid].xyz = np.array([np.nan, 0.0, np.inf])
+    rec.write_binary(str(p.sparse_dir))
+    res = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False)
+    assert res.report["totals"]["done"] == len(p.names)
+    for name in p.names:
+        assert np.isfinite(np.load(res.depth_path(name))).all()
+    # a camera with NaN parameters: every view of it is skipped with the reason
+    cam = rec.cameras[1]
+    cam.params = np.array([np.nan, 48.0, 36.0, 0.0])
+    rec.write_binary(str(p.sparse_dir))
+    with pytest.raises(DensifyError, match="no usable view"):
+        sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out2", progress=False)
+    rep = json.loads((tmp_path / "out2" / "report.json").read_text())
+    assert all("non-finite" in v["reason"] for v in rep["views"].values())
+
+
+def test_previous_run_and_resume(plane, tmp_path):
+    out = tmp_path / "out"
+
+    class Interrupt(Exception):
+        pass
+
+    class FailingRefiner(PassThroughRefiner):
+        calls = 0
+
+        def refine(self, *a):
+            FailingRefiner.calls += 1
+            if FailingRefiner.calls == 3:
+                raise Interrupt()
+            return super().refine(*a)
+
+    with pytest.raises(Interrupt):
+        sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, refiner=FailingRefiner())
+    done = sorted(p for p in (out / "depth").glob("*.npy"))
+    assert len(done) == 2
+    assert not list(out.rglob("*.tmp*")), "no temporary file is left behind"
+    mtimes = {p: p.stat().st_mtime_ns for p in done}
+    # the same options (the refiner is named "none" either way) resume: finished views are reused
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False)
+    assert res.report["totals"]["resumed"] == 2 and res.report["totals"]["done"] == len(plane.names)
+    assert all(p.stat().st_mtime_ns == m for p, m in mtimes.items())
+    # other options on the same folder: a clear error, nothing lost
+    with pytest.raises(DensifyError, match="previous run with other options.*lam"):
+        sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, lam=5.0)
+    assert all(p.exists() for p in done)
+    # --overwrite starts afresh
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, lam=5.0, overwrite=True)
+    assert res.report["totals"]["resumed"] == 0
+
+
+def test_foreign_output_folder_is_refused(plane, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "fused.ply").write_text("someone else's file")
+    with pytest.raises(DensifyError, match="not from sfm-densify"):
+        sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False)
+    assert (out / "fused.ply").read_text() == "someone else's file"
+
+
+def test_bad_input_errors_name_the_file(tmp_path):
+    (tmp_path / "imgs").mkdir()
+    with pytest.raises(SceneError, match="not a COLMAP model"):
+        sfm_densify.densify(tmp_path / "imgs", tmp_path / "imgs", tmp_path / "out", progress=False)
+    p = plane_project(tmp_path / "s")
+    with pytest.raises(SceneError, match="nowhere: image folder not found"):
+        sfm_densify.densify(p.sparse_dir, tmp_path / "nowhere", tmp_path / "out", progress=False)
+    with pytest.raises(TypeError, match="unknown densify option"):
+        sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False, voxelsize=1)
+
+
+def test_png_writing_survives_pycolmap_first(tmp_path):
+    """The pipeline's PNG writing in a process that imported pycolmap before cv2."""
+    code = (
+        "import pycolmap, cv2, numpy as np, sys\n"
+        "from sfm_densify.export import write_depth\n"
+        "d = np.random.default_rng(0).uniform(1, 5, (480, 640)).astype(np.float32)\n"
+        "write_depth(__import__('pathlib').Path(sys.argv[1]), 'a/b.jpg', d, 1e-4)\n"
+        "png = cv2.imread(sys.argv[1] + '/depth/a/b.jpg.png', cv2.IMREAD_UNCHANGED)\n"
+        "assert png.dtype == np.uint16 and np.abs(png * 1e-4 - d).max() <= 1e-4\n"
+        "print('ok')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
