@@ -75,3 +75,15 @@ def test_points_from_intrinsics(tmp_path):
     out = ref.refine(img, sparse, coarse, K)
     np.testing.assert_allclose(out.points, P.points_from_depth(out.depth, K), atol=1e-6)
     np.testing.assert_array_equal(out.points[..., 2], out.depth)
+
+
+def test_dynamic_model_gets_multiples_of_14(tmp_path):
+    ref = load_refiner(make_tiny_refiner_onnx(tmp_path / "r.onnx"))
+    ref.multiple = 14  # as an LDCM export with dynamic axes would declare
+    h, w = 30, 40
+    feeds, pl = ref.preprocess(np.full((h, w, 3), 9, np.uint8), np.zeros((h, w), np.float32),
+                               np.full((h, w), 3.0, np.float32))
+    assert feeds["image"].shape == (1, 3, 28, 42) and pl.top == pl.left == 0
+    out = ref.refine(np.full((h, w, 3), 9, np.uint8), np.zeros((h, w), np.float32),
+                     np.full((h, w), 3.0, np.float32), K)
+    np.testing.assert_allclose(out.depth, 3.0, rtol=1e-6)

@@ -171,7 +171,9 @@ def make_tiny_refiner_onnx(
 
     Inputs and output follow ``docs/models.md`` (``image``, ``sparse_depth``,
     ``sparse_mask``, ``coarse_depth``, ``depth_scale`` -> ``points``
-    (N, H, W, 3)); ``height`` / ``width`` None gives dynamic spatial axes. The
+    (N, H, W, 3)); ``height`` / ``width`` None gives dynamic spatial axes (and, as the
+    model is pointwise, metadata ``sfm_densify.patch_size=1``: views are fed at their
+    own size, so the refined depth is exactly ``a * coarse + b * median``). The
     sparse depth enters with weight 0 (kept so that every input is used).
     """
     from onnx import TensorProto, helper
@@ -204,5 +206,7 @@ def make_tiny_refiner_onnx(
     meta = {}
     if metadata:
         meta = {"sfm_densify.output_kind": "pointmap", "sfm_densify.family": "tiny_linear_refiner",
-                "sfm_densify.role": "refiner", "sfm_densify.contract": "1"}
+                "sfm_densify.role": "refiner", "sfm_densify.contract": "1",
+                # pointwise: any size works, so dynamic-size inputs need no resize
+                "sfm_densify.patch_size": "1"}
     return save_model(path, nodes, inputs, outputs, inits, meta)
