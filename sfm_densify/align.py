@@ -255,7 +255,7 @@ def lwlr_align(
     valid: Optional[np.ndarray] = None,
     space: str = "depth",
     power: float = 1.0,
-    ridge: float = 1e-3,
+    ridge: float = 1e-6,
     keep_sparse: bool = True,
 ) -> np.ndarray:
     """Local weighted linear regression of the prior onto the sparse depth.
@@ -264,17 +264,16 @@ def lwlr_align(
     valid pixel p a weighted least-squares scale and shift over its ``k`` nearest
     sparse points (image-plane distance d_pk, in pixels)::
 
-        (s_p, t_p) = argmin sum_k (v_k / d_pk^power)^2 (T_k - s g_k - t)^2
-                     + ridge * V_p * ((s - 1)^2 * var_p + t^2)
+        (s_p, t_p) = argmin sum_k omega_pk (T_k - s g_k - t)^2 + ridge * W_p * var_p * (s - 1)^2
 
-    where g = globally aligned prior, T = sparse target (depth, or 1 / depth with
-    ``space="disparity"``), v_k = sqrt(w_k) the per-point weights, V_p the sum of the
-    squared neighbour weights and var_p the weighted variance of g_k (so ``ridge`` is
-    scale-free). The small ridge pulls the local model towards the global one and
-    makes it defined when the neighbours have (nearly) one prior value. The residual
-    weight 1 / d (squared-residual weight 1 / d^2) matches the reference
-    implementation, which multiplies both sides of the system by 1 / d. d is floored
-    at 0.5 px.
+    with omega_pk = w_k / d_pk^(2 power), g = the globally aligned prior, T = the sparse
+    target (depth, or 1 / depth with ``space="disparity"``), W_p = sum_k omega_pk and
+    var_p the omega-weighted variance of the g_k. The ridge only pulls the local slope
+    towards the global one (s = 1); it is scale-free and keeps the fit defined when the
+    neighbours have (nearly) one prior value (then s = 1 and t fits the local level).
+    The default ``power=1`` (residual weight 1 / d, squared-residual weight 1 / d^2)
+    matches the reference implementation, which multiplies both sides of the system
+    by 1 / d. d is floored at 0.5 px (a pixel's own sparse point).
 
     Parameters
     ----------
@@ -293,7 +292,7 @@ def lwlr_align(
     power : float
         Distance exponent of the residual weight.
     ridge : float
-        Pull towards the global fit (dimensionless).
+        Pull of the local slope towards the global one (dimensionless).
     keep_sparse : bool
         Return S itself at the sparse pixels (as the reference does).
 
@@ -332,11 +331,10 @@ def lwlr_align(
     dg, dt = gk - mg[:, None], tk - mt[:, None]
     var = (omega * dg * dg).sum(1) / W0
     cov = (omega * dg * dt).sum(1) / W0
-    # Centred normal equations with the ridge: s (var + ridge var) = cov + ridge var, and
-    # t from the weighted means (the ridge on t is folded in below).
-    reg = ridge * np.maximum(var, 1e-12 * np.maximum(mg * mg, 1e-30))
+    # centred normal equations; the ridge acts on the slope only
+    reg = ridge * np.maximum(var, 1e-12 * mg * mg + 1e-300)
     s = (cov + reg) / (var + reg)
-    t = (mt - s * mg) / (1.0 + ridge)
+    t = mt - s * mg
     est = s * g[qy, qx] + t
     out = np.zeros(prior.shape)
     if space == "depth":
