@@ -21,8 +21,8 @@ def _setup_logging(verbose: int) -> None:
 def densify_options(f):
     """Options shared by ``run`` and ``example``."""
     opts = [
-        click.option("--prior", default="guided", show_default=True, metavar="NAME|PATH",
-                     help="Relative-depth prior: 'guided' (embedded, image-guided completion of the "
+        click.option("--prior", default="planar", show_default=True, metavar="NAME|PATH",
+                     help="Relative-depth prior: 'planar' (embedded, piecewise-planar completion of the "
                           "sparse depth, no model file) or a Depth Anything V2 / MoGe ONNX file or "
                           "model name in the cache folder. Env: SFM_DENSIFY_PRIOR_MODEL."),
         click.option("--prior-model", "prior_model", default=None, metavar="PATH",

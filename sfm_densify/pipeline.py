@@ -31,7 +31,7 @@ logger = logging.getLogger(__name__)
 #: Options of :func:`densify` and their defaults. Lengths are in output units
 #: (SfM units, or metres when ``scale`` is given) unless said otherwise.
 DEFAULT_OPTIONS: dict[str, Any] = dict(
-    prior="guided",            # "guided" (embedded, no model file) or an ONNX model path/name
+    prior="planar",            # "planar" (embedded, no model file) or an ONNX model path/name
     refiner=None,              # None (pass-through) or an ONNX model path/name
     prior_sha256=None,         # expected sha256 of the prior model file
     refiner_sha256=None,       # expected sha256 of the refiner model file
@@ -152,7 +152,7 @@ def _providers(device: str) -> Optional[list[str]]:
 
 def _make_prior(options: dict) -> Prior:
     spec = options["prior"]
-    if spec in (None, "guided"):
+    if spec in (None, "planar"):
         return default_prior()
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
@@ -174,7 +174,7 @@ def _make_refiner(options: dict) -> Refiner:
 
 def _run_signature(options: dict, sparse_dir: Path, image_dir: Path) -> dict:
     sig = {k: (str(options[k]) if isinstance(options[k], Path) else options[k]) for k in _DEPTH_OPTIONS}
-    for k, none_name in (("prior", "guided"), ("refiner", "none")):
+    for k, none_name in (("prior", "planar"), ("refiner", "none")):
         if sig[k] is None:
             sig[k] = none_name
         elif not isinstance(sig[k], str):

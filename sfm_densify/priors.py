@@ -68,27 +68,48 @@ class Prior(Protocol):
     def predict(self, image: np.ndarray, sparse_depth: np.ndarray) -> PriorOutput: ...
 
 
-def _interpolate_disparity(uv: np.ndarray, disparity: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Piecewise-linear interpolation of disparity over the Delaunay triangulation.
+def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Give every pixel the value of its nearest known pixel (Euclidean distance).
 
-    Inverse depth is an affine function of the pixel coordinates on a 3D plane, so
-    interpolating disparity (not depth) is exact on planar triangles. Outside the
-    convex hull the nearest point's value is used.
+    Parameters
+    ----------
+    values : (H, W) float map; only pixels where ``known`` is True are read.
+    known : (H, W) bool, at least one True.
+    """
+    import cv2
+
+    # distance transform with labels: each zero pixel of the input is a seed with its own label
+    _, labels = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    seeds = np.flatnonzero(known.ravel())
+    # labels are numbered 1.. in raster order of the seed pixels
+    return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
+
+
+def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
+
+    Parameters
+    ----------
+    uv : (N, 2) pixel coordinates (COLMAP convention) of the samples.
+    values : (N,) sample values.
+    height, width : output size in pixels.
+
+    Returns
+    -------
+    (H, W) float64 interpolated at pixel centres; NaN outside the convex hull.
     """
     from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import cKDTree
+    from scipy.spatial import QhullError
 
+    if len(uv) < 3:
+        return np.full((height, width), np.nan)
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    grid = np.stack([u.ravel(), v.ravel()], axis=1)
-    if len(uv) >= 3 and np.linalg.matrix_rank(uv - uv.mean(0)) == 2:
-        out = LinearNDInterpolator(uv, disparity, fill_value=np.nan)(grid)
-    else:
-        out = np.full(len(grid), np.nan)
-    miss = ~np.isfinite(out)
-    if miss.any():
-        _, nn = cKDTree(uv).query(grid[miss])
-        out[miss] = disparity[nn]
-    return out.reshape(height, width)
+    try:
+        f = LinearNDInterpolator(uv, values, fill_value=np.nan)
+    except QhullError:  # all points on one line
+        return np.full((height, width), np.nan)
+    return f(np.stack([u.ravel(), v.ravel()], axis=1)).reshape(height, width)
 
 
 def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -> np.ndarray:
@@ -113,50 +134,60 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -
     return box(a) * guide + box(b)
 
 
-class GuidedCompletionPrior:
-    """The embedded default prior: image-guided completion of the sparse depth.
+class PlanarPrior:
+    """The embedded default prior: piecewise-planar completion of the sparse depth.
 
-    Needs no model file. The sparse disparity (1 / depth) is interpolated
-    piecewise-linearly over the Delaunay triangulation of the observed pixels
-    (exact on planes), extended to the border by the nearest point, and then
-    smoothed by a guided filter on the image so that the relative map's gradients
-    follow image edges. It is returned as a disparity prior; alignment fits it
-    in disparity space.
+    Needs no model file. The sparse disparity (1 / depth) is interpolated linearly
+    over the Delaunay triangulation of the observed pixels: inverse depth is an
+    affine function of the pixel on a 3D plane, so this is exact wherever a
+    triangle lies on one plane. Pixels outside the triangulation take the nearest
+    observed value. It is returned as a disparity prior (alignment fits it in
+    disparity space), valid everywhere.
+
+    An image-guided variant smooths the log-disparity with a guided filter on the
+    image (``guide_radius`` > 0, a fraction of the image diagonal). It is off by
+    default: on lund's withheld SfM points it raised the median relative error
+    from 1.5% to 3.6% (radius 0.01), since image edges there are mostly texture,
+    not depth edges.
 
     Parameters
     ----------
-    radius : guided-filter radius in pixels, as a fraction of the image diagonal
-        (0 disables the filter).
-    eps : guided-filter regularisation (guide in [0, 1]).
+    guide_radius : guided-filter radius as a fraction of the image diagonal (0 = off).
+    guide_eps : guided-filter regularisation (guide values in [0, 1]).
     """
 
-    name = "guided"
+    name = "planar"
 
-    def __init__(self, radius: float = 0.01, eps: float = 1e-3):
-        self.radius = radius
-        self.eps = eps
+    def __init__(self, guide_radius: float = 0.0, guide_eps: float = 1e-3):
+        self.guide_radius = guide_radius
+        self.guide_eps = guide_eps
 
     def predict(self, image: np.ndarray, sparse_depth: np.ndarray) -> PriorOutput:
         sparse_depth = np.asarray(sparse_depth, dtype=np.float64)
         H, W = sparse_depth.shape
-        rows, cols = np.nonzero(np.isfinite(sparse_depth) & (sparse_depth > 0))
+        known = np.isfinite(sparse_depth) & (sparse_depth > 0)
+        rows, cols = np.nonzero(known)
         if len(rows) == 0:
-            raise ValueError("guided prior: the view has no sparse depth")
+            raise ValueError("planar prior: the view has no sparse depth")
+        disp_sparse = np.zeros((H, W))
+        disp_sparse[known] = 1.0 / sparse_depth[known]
         uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
-        disp = 1.0 / sparse_depth[rows, cols]
-        dense = _interpolate_disparity(uv, disp, H, W)
-        r = int(round(self.radius * np.hypot(H, W)))
+        dense = planar_interpolation(uv, disp_sparse[rows, cols], H, W)
+        miss = ~np.isfinite(dense)
+        if miss.any():
+            dense[miss] = nearest_fill(disp_sparse, known)[miss]
+        r = int(round(self.guide_radius * np.hypot(H, W)))
         if r > 0 and image is not None:
             grey = image.astype(np.float64).mean(axis=2) / 255.0
-            # filter log-disparity so the result stays positive
-            dense = np.exp(guided_filter(grey, np.log(dense), r, self.eps))
+            # filter log-disparity so that the result stays positive
+            dense = np.exp(guided_filter(grey, np.log(dense), r, self.guide_eps))
         return PriorOutput(values=dense.astype(np.float32), kind="disparity",
                            valid=np.ones((H, W), dtype=bool))
 
 
 def default_prior() -> Prior:
-    """The prior used when no model is given: :class:`GuidedCompletionPrior`."""
-    return GuidedCompletionPrior()
+    """The prior used when no model is given: :class:`PlanarPrior`."""
+    return PlanarPrior()
 
 
 def relative_depth_from_prior(

@@ -1,0 +1,61 @@
+"""The embedded prior and the prior-to-depth conversion, against closed-form answers."""
+
+import numpy as np
+import pytest
+
+from sfm_densify.priors import PlanarPrior, PriorOutput, nearest_fill, planar_interpolation, relative_depth_from_prior
+
+
+def _tilted_plane_depth(H, W):
+    """Camera z of a tilted plane, f = 100 px: 1/z is affine in the pixel."""
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    return 1.0 / (0.2 + 0.001 * u - 0.0005 * v)
+
+
+def test_planar_prior_is_exact_on_a_plane():
+    H, W = 60, 80
+    gt = _tilted_plane_depth(H, W)
+    rng = np.random.default_rng(1)
+    sparse = np.zeros((H, W))
+    idx = rng.choice(H * W, 40, replace=False)
+    sparse.ravel()[idx] = gt.ravel()[idx]
+    out = PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), sparse)
+    assert out.kind == "disparity" and out.valid.all()
+    depth, valid = relative_depth_from_prior(out, sparse)
+    inside = np.isfinite(planar_interpolation(np.stack([idx % W + 0.5, idx // W + 0.5], 1), gt.ravel()[idx], H, W))
+    assert inside.mean() > 0.7
+    np.testing.assert_allclose(depth[inside], gt[inside], rtol=1e-5)
+
+
+def test_nearest_fill():
+    known = np.zeros((5, 7), bool)
+    known[0, 0] = known[4, 6] = True
+    vals = np.zeros((5, 7))
+    vals[0, 0], vals[4, 6] = 1.0, 2.0
+    f = nearest_fill(vals, known)
+    assert f[0, 1] == 1.0 and f[1, 0] == 1.0 and f[4, 5] == 2.0 and f[3, 6] == 2.0
+
+
+def test_disparity_prior_fitted_in_disparity_space():
+    H, W = 30, 40
+    gt = _tilted_plane_depth(H, W)
+    rel_disp = 3.0 / gt + 0.7  # affine in disparity, not in depth
+    sparse = np.zeros((H, W))
+    sparse[::7, ::9] = gt[::7, ::9]
+    depth, valid = relative_depth_from_prior(PriorOutput(rel_disp, "disparity", np.ones((H, W), bool)), sparse)
+    assert valid.all()
+    np.testing.assert_allclose(depth, gt, rtol=1e-6)
+
+
+def test_prior_invalid_pixels_stay_out():
+    H, W = 10, 12
+    vals = np.ones((H, W), np.float32)
+    vals[0, 0] = np.nan
+    valid = np.ones((H, W), bool)
+    valid[5, 5] = False
+    out = PriorOutput(vals, "depth", valid)
+    assert not out.valid[0, 0] and not out.valid[5, 5] and out.valid.sum() == H * W - 2
+    with pytest.raises(ValueError, match="kind"):
+        PriorOutput(vals, "normals", valid)
+    with pytest.raises(ValueError, match="no sparse depth"):
+        PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), np.zeros((H, W)))
