@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from cli.export_onnx import export_onnx
 from sfm_densify import __version__
 
 logger = logging.getLogger("sfm_densify")
@@ -145,15 +146,20 @@ def run(sparse_dir: Path, image_dir: Path, out_dir: Path, **kw) -> None:
 def example(out_dir: Path, preset: str, example_seed: int, **kw) -> None:
     """Build the embedded example in OUT_DIR (a procedural textured scene rendered with Open3D,
     with ground truth, then a real pycolmap SfM on its images) and densify it into OUT_DIR/dense."""
+    from sfm_densify.evaluate import format_table
     from sfm_densify.example import run_example
 
     kw = _densify_kwargs(kw)
     try:
-        result = run_example(out_dir, preset=preset, seed=example_seed, **kw)
+        _, result, metrics = run_example(out_dir, preset=preset, seed=example_seed, **kw)
     except (ValueError, RuntimeError, OSError) as exc:
         _fail(exc)
     click.echo(_summary(result))
+    click.echo("\nagainst the ground truth (depth per view; fused points after a Sim3 to the GT frame):")
+    click.echo(format_table(metrics["rows"]))
 
+
+main.add_command(export_onnx)
 
 if __name__ == "__main__":
     main()
