@@ -94,6 +94,8 @@ def resolve_model_path(spec: "str | os.PathLike | None", env_var: Optional[str] 
     p = Path(spec).expanduser()
     if p.is_file():
         return p
+    if p.is_dir() and (p / "model.onnx").is_file():
+        return p / "model.onnx"
     if _looks_like_path(spec) or p.is_absolute():
         raise ModelNotFoundError(f"model file {str(p)!r} (from {source}) does not exist. {hint}")
     cache = cache_dir()
