@@ -38,7 +38,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sfm_densify.models import processing as P  # noqa: E402
 
 logger = logging.getLogger("bench_models")
 
@@ -129,7 +128,7 @@ def bench_ldcm(repeat: int, workdir: Path, authors_repo: str | None, config: str
     import torch
 
     from sfm_densify.models import load_refiner
-    from sfm_densify.models.export import build_model, example_inputs, export_ldcm_onnx, torch_points
+    from sfm_densify.models.export import build_model, export_ldcm_onnx, torch_points
 
     rows, notes = [], []
     onnx_path = workdir / f"ldcm_{config}_random.onnx"

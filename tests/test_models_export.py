@@ -8,7 +8,7 @@ pytest.importorskip("onnx")
 
 from sfm_densify.models import load_refiner
 from sfm_densify.models.export import example_inputs, export_ldcm_onnx
-from sfm_densify.models.ldcm import LDCM, get_config, load_ldcm_checkpoint
+from sfm_densify.models.ldcm import LDCM, load_ldcm_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ Needs torch and onnx (``pip install torch==2.13.0 onnx``).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import warnings
 from dataclasses import dataclass, field
