@@ -63,7 +63,7 @@ def densify_options(f):
         click.option("--holdout-fraction", type=float, default=0.0, show_default=True,
                      help="Share of SfM tracks (0-1) withheld from the input and scored: REL and delta1 "
                           "at the pixels that observed them go to report.json."),
-        click.option("--seed", type=int, default=0, show_default=True, help="Seed of the holdout split."),
+        click.option("--holdout-seed", type=int, default=0, show_default=True, help="Seed of the holdout split."),
         click.option("--max-views", type=int, default=None,
                      help="Process only the first N views, by image name."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",

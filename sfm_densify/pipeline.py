@@ -38,7 +38,7 @@ DEFAULT_OPTIONS: dict[str, Any] = dict(
     alignment="poisson",       # "poisson", "global" or "lwlr"
     lam=1.0,                   # Poisson data-term weight per sparse point
     holdout_fraction=0.0,      # share of SfM tracks withheld from the input and scored
-    seed=0,                    # seed of the holdout split
+    holdout_seed=0,            # seed of the holdout split
     min_points=3,              # views with fewer sparse points are skipped
     max_image_size=-1,         # longest side of the undistorted views in pixels, -1 = native
     scale=None,                # metres per SfM unit; None = outputs in SfM units
@@ -51,7 +51,7 @@ DEFAULT_OPTIONS: dict[str, Any] = dict(
 )
 
 #: Options that change the per-view depth: a resumed run must share them.
-_DEPTH_OPTIONS = ("prior", "refiner", "alignment", "lam", "holdout_fraction", "seed",
+_DEPTH_OPTIONS = ("prior", "refiner", "alignment", "lam", "holdout_fraction", "holdout_seed",
                   "min_points", "max_image_size", "scale")
 
 _OUTPUTS = ("depth", "sparse", "fused.ply", "mesh.ply", "report.json", "run.json", "cameras.json")
@@ -276,7 +276,7 @@ def densify(sparse_dir: Path | str, image_dir: Path | str, out_dir: Path | str, 
     signature = _run_signature(opts, sparse_dir, image_dir)
     reused = _prepare_out_dir(out_dir, signature, overwrite)
     prior, refiner = _make_prior(opts), _make_refiner(opts)
-    held = heldout_point_ids(rec.points3D.keys(), opts["holdout_fraction"], opts["seed"])
+    held = heldout_point_ids(rec.points3D.keys(), opts["holdout_fraction"], opts["holdout_seed"])
     # one PNG quantum for the whole run, from the model alone, so resumed views agree
     depth_unit = float(stats["max_depth"] * 4.0 * scale / 65535.0)
     export.write_png_scale(out_dir, depth_unit, units)

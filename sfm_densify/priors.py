@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -86,30 +86,61 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
 
 
-def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int) -> np.ndarray:
+def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int,
+                         *, image: Optional[np.ndarray] = None, max_ratio: float = np.inf
+                         ) -> np.ndarray:
     """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
+
+    With an ``image``, triangles whose vertex values differ by more than a factor
+    ``max_ratio`` (they span a depth discontinuity, where a plane through them is
+    wrong) are filled edge-aware instead: each pixel takes the value of the vertex
+    whose colour is closest to its own.
 
     Parameters
     ----------
     uv : (N, 2) pixel coordinates (COLMAP convention) of the samples.
-    values : (N,) sample values.
+    values : (N,) positive sample values (disparity).
     height, width : output size in pixels.
+    image : (H, W, 3) uint8 RGB or None.
+    max_ratio : vertex-value ratio above which a triangle counts as a discontinuity.
 
     Returns
     -------
-    (H, W) float64 interpolated at pixel centres; NaN outside the convex hull.
+    (H, W) float64 at pixel centres; NaN outside the convex hull.
     """
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import QhullError
+    from scipy.spatial import Delaunay, QhullError
 
+    out = np.full((height, width), np.nan)
     if len(uv) < 3:
-        return np.full((height, width), np.nan)
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        return out
     try:
-        f = LinearNDInterpolator(uv, values, fill_value=np.nan)
+        tri = Delaunay(uv)
     except QhullError:  # all points on one line
-        return np.full((height, width), np.nan)
-    return f(np.stack([u.ravel(), v.ravel()], axis=1)).reshape(height, width)
+        return out
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    xy = np.stack([u.ravel(), v.ravel()], axis=1)
+    simplex = tri.find_simplex(xy)
+    inside = simplex >= 0
+    s = simplex[inside]
+    T = tri.transform[s]
+    b2 = np.einsum("nij,nj->ni", T[:, :2], xy[inside] - T[:, 2])
+    bary = np.concatenate([b2, 1 - b2.sum(1, keepdims=True)], axis=1)
+    vert = tri.simplices[s]
+    vals = values[vert]
+    flat = np.sum(bary * vals, axis=1)
+    if image is not None and np.isfinite(max_ratio):
+        vmin, vmax = values[tri.simplices].min(1), values[tri.simplices].max(1)
+        jump = (vmax > max_ratio * vmin)[s]
+        if jump.any():
+            img = image.reshape(-1, 3).astype(np.float32)
+            col = np.clip(np.floor(uv).astype(int), 0, [width - 1, height - 1])
+            vert_rgb = img[col[:, 1] * width + col[:, 0]]
+            pix = img[np.flatnonzero(inside)[jump]]
+            d = np.sum((vert_rgb[vert[jump]] - pix[:, None, :]) ** 2, axis=2)
+            d -= 1e-3 * bary[jump]  # ties go to the nearer vertex
+            flat[jump] = vals[jump][np.arange(jump.sum()), np.argmin(d, axis=1)]
+    out.ravel()[np.flatnonzero(inside)] = flat
+    return out
 
 
 def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -> np.ndarray:
@@ -141,24 +172,36 @@ class PlanarPrior:
     over the Delaunay triangulation of the observed pixels: inverse depth is an
     affine function of the pixel on a 3D plane, so this is exact wherever a
     triangle lies on one plane. Pixels outside the triangulation take the nearest
-    observed value. It is returned as a disparity prior (alignment fits it in
-    disparity space), valid everywhere.
+    observed value, up to ``max_extrapolation`` (a fraction of the image diagonal)
+    beyond the triangulation; farther pixels are invalid. It is returned as a
+    disparity prior (alignment fits it in disparity space).
 
-    An image-guided variant smooths the log-disparity with a guided filter on the
-    image (``guide_radius`` > 0, a fraction of the image diagonal). It is off by
-    default: on lund's withheld SfM points it raised the median relative error
-    from 1.5% to 3.6% (radius 0.01), since image edges there are mostly texture,
-    not depth edges.
+    Two image-guided variants are options, both off by default because they
+    measured worse (see README, "Embedded prior"):
+
+    * ``edge_ratio``: triangles whose vertex disparities differ by more than this
+      factor span a depth edge; their pixels take the vertex of the closest colour.
+      On the tiny example it raised precision at 1% from 0.84 to 0.93 but REL from
+      0.094 to 0.126.
+    * ``guide_radius``: a guided filter on the image smooths the log-disparity. On
+      lund's withheld SfM points it raised the median relative error from 1.5% to
+      3.6% (radius 0.01), since image edges there are mostly texture.
 
     Parameters
     ----------
+    edge_ratio : disparity ratio marking a depth-edge triangle (inf = off).
+    max_extrapolation : how far beyond the triangulation the nearest value is used,
+        as a fraction of the image diagonal (inf = everywhere).
     guide_radius : guided-filter radius as a fraction of the image diagonal (0 = off).
     guide_eps : guided-filter regularisation (guide values in [0, 1]).
     """
 
     name = "planar"
 
-    def __init__(self, guide_radius: float = 0.0, guide_eps: float = 1e-3):
+    def __init__(self, edge_ratio: float = np.inf, max_extrapolation: float = 0.03,
+                 guide_radius: float = 0.0, guide_eps: float = 1e-3):
+        self.edge_ratio = edge_ratio
+        self.max_extrapolation = max_extrapolation
         self.guide_radius = guide_radius
         self.guide_eps = guide_eps
 
@@ -172,17 +215,23 @@ class PlanarPrior:
         disp_sparse = np.zeros((H, W))
         disp_sparse[known] = 1.0 / sparse_depth[known]
         uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
-        dense = planar_interpolation(uv, disp_sparse[rows, cols], H, W)
+        dense = planar_interpolation(uv, disp_sparse[rows, cols], H, W, image=image,
+                                     max_ratio=self.edge_ratio)
         miss = ~np.isfinite(dense)
+        valid = np.ones((H, W), dtype=bool)
         if miss.any():
             dense[miss] = nearest_fill(disp_sparse, known)[miss]
+            if np.isfinite(self.max_extrapolation) and (~miss).any():
+                import cv2
+
+                dist = cv2.distanceTransform(miss.astype(np.uint8), cv2.DIST_L2, 5)
+                valid = dist <= self.max_extrapolation * np.hypot(H, W)
         r = int(round(self.guide_radius * np.hypot(H, W)))
         if r > 0 and image is not None:
             grey = image.astype(np.float64).mean(axis=2) / 255.0
             # filter log-disparity so that the result stays positive
             dense = np.exp(guided_filter(grey, np.log(dense), r, self.guide_eps))
-        return PriorOutput(values=dense.astype(np.float32), kind="disparity",
-                           valid=np.ones((H, W), dtype=bool))
+        return PriorOutput(values=dense.astype(np.float32), kind="disparity", valid=valid)
 
 
 def default_prior() -> Prior:

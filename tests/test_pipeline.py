@@ -37,7 +37,7 @@ def test_plane_depth_and_outputs(plane, tmp_path):
         d = np.load(res.depth_path(name))
         assert d.dtype == np.float32 and d.shape == (view.height, view.width)
         m = d > 0
-        assert m.mean() > 0.99
+        assert m.mean() > 0.95  # all but the corners beyond the triangulation
         assert np.median(np.abs(d[m] / gt[m] - 1)) < 1e-3
         assert np.abs(d[m] / gt[m] - 1).max() < 0.02
         # the 16-bit PNG holds the same depth at its documented quantum

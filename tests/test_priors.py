@@ -20,7 +20,7 @@ def test_planar_prior_is_exact_on_a_plane():
     idx = rng.choice(H * W, 40, replace=False)
     sparse.ravel()[idx] = gt.ravel()[idx]
     out = PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), sparse)
-    assert out.kind == "disparity" and out.valid.all()
+    assert out.kind == "disparity" and out.valid.mean() > 0.8
     depth, valid = relative_depth_from_prior(out, sparse)
     inside = np.isfinite(planar_interpolation(np.stack([idx % W + 0.5, idx // W + 0.5], 1), gt.ravel()[idx], H, W))
     assert inside.mean() > 0.7
