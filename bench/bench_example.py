@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sfm_densify.evaluate import Evaluator, format_table  # noqa: E402
@@ -36,13 +38,14 @@ logger = logging.getLogger("bench_example")
 
 
 def _sweep_table(sweep: dict[str, dict[float, dict]]) -> str:
-    head = (f"{'method':<10} {'wt':>4} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} | "
+    head = (f"{'method':<10} {'wt':>4} {'views':>5} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} | "
             f"{'P@2%':>6} {'R@2%':>6} {'F@2%':>6} | {'points':>8}")
     lines = [head, "-" * len(head)]
     for method, rows in sweep.items():
         for wt, r in sorted(rows.items()):
             a, b = r["1%"], r["2%"]
-            lines.append(f"{method:<10} {wt:4g} | {a['precision']:6.3f} {a['recall']:6.3f} {a['fscore']:6.3f} | "
+            views = f">={int(np.floor(wt)) + 1}"
+            lines.append(f"{method:<10} {wt:4g} {views:>5} | {a['precision']:6.3f} {a['recall']:6.3f} {a['fscore']:6.3f} | "
                          f"{b['precision']:6.3f} {b['recall']:6.3f} {b['fscore']:6.3f} | {r['n_points']:8d}")
     return "\n".join(lines)
 
@@ -54,8 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--weight-threshold", type=float, default=None,
                     help="TSDF extraction weight for the main table (default: densify's default)")
-    ap.add_argument("--sweep", default="1,1.5,2,3,4,6",
-                    help="comma-separated extraction weight thresholds to sweep ('' = none)")
+    ap.add_argument("--sweep", default="0.5,1,2,3,5",
+                    help="comma-separated extraction weight thresholds to sweep ('' = none); Open3D "
+                         "keeps weight > threshold, so 0.5 = seen by >= 1 view, 1 = >= 2, 2 = >= 3")
     ap.add_argument("--overwrite", action="store_true", help="rebuild the example and redo densify")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
@@ -63,6 +67,7 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s: %(message)s")
 
     import sfm_densify
+    import sfm_densify.pipeline
 
     timings = {}
     t0 = time.perf_counter()
@@ -73,25 +78,44 @@ def main(argv=None) -> int:
     if args.weight_threshold is not None:
         opts["weight_threshold"] = args.weight_threshold
     t0 = time.perf_counter()
-    result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, args.out_dir / "dense",
-                                 overwrite=args.overwrite, progress=args.verbose, **opts)
+    dense = args.out_dir / "dense"
+    try:
+        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense,
+                                     overwrite=args.overwrite, progress=args.verbose, **opts)
+    except sfm_densify.pipeline.DensifyError as exc:
+        if "previous run" not in str(exc):
+            raise
+        # the bench owns OUT_DIR/dense: a run with other options (or an older version) is redone
+        logger.warning("%s; redoing it", exc)
+        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense, overwrite=True,
+                                     progress=args.verbose, **opts)
     timings["densify_s"] = time.perf_counter() - t0
     wt = float(result.report.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0))
 
     t0 = time.perf_counter()
     ev = Evaluator(scene)
     hdr = ev.header()
+    sweep_wts = [float(x) for x in args.sweep.split(",") if x.strip()]
+    linear = ev.linear_rows(sorted(set(sweep_wts) | {wt}))
     rows = {
         "default pipeline": ev.output_row(result.out_dir),
-        "linear interpolation": ev.linear_rows([wt])[wt],
+        "linear interpolation": linear[wt],
         "SfM points": ev.sfm_row(),
     }
-    sweep_wts = [float(x) for x in args.sweep.split(",") if x.strip()]
+    # depth on the pixels that both the pipeline and the interpolation predict
+    from sfm_densify.evaluate import depth_scores, load_output_depths
+
+    _, lin_depth = ev.baselines()
+    common = {n: (d > 0) for n, d in lin_depth.items()}
+    common_scores = {
+        "default pipeline": depth_scores(load_output_depths(result.out_dir, common), scene, ev.sim3, common),
+        "linear interpolation": depth_scores(lin_depth, scene, ev.sim3, common),
+    }
     sweep = {}
     if sweep_wts:
         sweep["pipeline"] = ev.output_sweep(result.out_dir, sweep_wts)
-        sweep["linear"] = {w: {k: v for k, v in r.items() if k in ("1%", "2%", "n_points")}
-                           for w, r in ev.linear_rows(sweep_wts).items()}
+        sweep["linear"] = {w: {k: v for k, v in linear[w].items() if k in ("1%", "2%", "n_points")}
+                           for w in sweep_wts}
     timings["evaluate_s"] = time.perf_counter() - t0
 
     print(f"example: {scene.root} (preset {args.preset}, seed {args.seed}); SfM: "
@@ -105,6 +129,9 @@ def main(argv=None) -> int:
     print(f"TSDF extraction weight threshold: {wt:g}; voxel "
           f"{result.report.get('totals', {}).get('fusion', {}).get('voxel_size', float('nan')):.4f} SfM units\n")
     print(format_table(rows))
+    print("\ndepth on the pixels both predict (inside the sparse points' convex hull):")
+    for k, d in common_scores.items():
+        print(f"  {k:<22} REL {d['rel']:.4f}  delta1 {d['delta1']:.3f}")
     if sweep:
         print("\nTSDF extraction weight threshold sweep (same depth maps, re-fused):")
         print(_sweep_table(sweep))
@@ -113,6 +140,8 @@ def main(argv=None) -> int:
     for r in rows.values():
         r.pop("per_view", None)
     out = dict(header=hdr, weight_threshold=wt, rows=rows,
+               depth_common_pixels={k: {"rel": d["rel"], "delta1": d["delta1"]}
+                                    for k, d in common_scores.items()},
                sweep={m: {str(k): v for k, v in s.items()} for m, s in sweep.items()},
                timings=timings, densify_totals=result.report.get("totals", {}))
     (args.out_dir / "bench.json").write_text(json.dumps(out, indent=1))

@@ -29,7 +29,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from .metrics import depth_metrics, fscore, umeyama_sim3
+from .metrics import depth_metrics, umeyama_sim3
 
 logger = logging.getLogger(__name__)
 
@@ -173,6 +173,15 @@ class GroundTruth:
     diagonal: float  # of the bounding box of ``points``
     mesh_diagonal: float  # of the whole GT mesh's bounding box
     spacing: float
+    _tree: object = None
+
+    def tree(self):
+        """cKDTree of ``points`` (built on first use)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.points)
+        return self._tree
 
 
 def ground_truth_points(scene, spacing: Optional[float] = None, seed: int = 0) -> GroundTruth:
@@ -181,13 +190,13 @@ def ground_truth_points(scene, spacing: Optional[float] = None, seed: int = 0) -
     Parameters
     ----------
     scene : :class:`sfm_densify.example.ExampleScene`.
-    spacing : sample spacing in metres; default 1/10 of 1% of the GT mesh's
+    spacing : sample spacing in metres; default 1/5 of 1% of the GT mesh's
         bounding-box diagonal (so well below the tightest F-score threshold).
     """
     mesh = scene.load_mesh()
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     mesh_diag = float(np.linalg.norm(V.max(0) - V.min(0)))
-    spacing = mesh_diag * 0.001 if spacing is None else float(spacing)
+    spacing = mesh_diag * 0.002 if spacing is None else float(spacing)
     pts = sample_mesh(V, F, spacing, seed)
     cams = scene.gt_cameras()
     seen = visible_mask(pts, ((c["K"], c["cam_from_world"], scene.gt_depth(n)) for n, c in cams.items()),
@@ -259,10 +268,9 @@ def sparse_and_linear_depths(sparse_dir) -> tuple[dict, dict, list]:
     return sparse, linear, views
 
 
-def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
-                weight_thresholds: Iterable[float], *, voxel_size: Optional[float] = None,
-                device: str = "cpu") -> dict[float, np.ndarray]:
-    """TSDF-fuse depth maps with the pipeline's settings; extract at several weight thresholds.
+def tsdf_from_depths(depths: dict[str, np.ndarray], views: list, sparse_dir, *,
+                     voxel_size: Optional[float] = None, device: str = "cpu"):
+    """TSDF-fuse depth maps with the pipeline's settings (:mod:`sfm_densify.fusion`).
 
     Parameters
     ----------
@@ -270,11 +278,10 @@ def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
     views : :class:`sfm_densify.scene.View` list (their K and cam_from_world, SfM frame).
     sparse_dir : the model (its depth statistics pick voxel, truncation and depth_max
         exactly as :func:`sfm_densify.densify` does).
-    weight_thresholds : extraction thresholds (accumulated weight, ~ views agreeing).
 
     Returns
     -------
-    threshold -> (N, 3) fused surface points, SfM frame.
+    :class:`sfm_densify.fusion.TSDFFusion` (SfM frame); extract with ``.mesh(wt)``.
     """
     from .fusion import TSDFFusion, fusion_params_from_stats
     from .scene import read_reconstruction, scene_depth_statistics
@@ -287,11 +294,24 @@ def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
         if d is None or not np.any(d > 0):
             continue
         tsdf.integrate(d, None, v.K, v.cam_from_world)
-    out = {}
-    for wt in weight_thresholds:
-        mesh = tsdf.mesh(weight_threshold=float(wt))
-        out[float(wt)] = np.asarray(mesh.vertices, np.float64)
-    return out
+    return tsdf
+
+
+def extract_points(tsdf, weight_threshold: float) -> np.ndarray:
+    """(N, 3) surface points (marching-cubes vertices, as the pipeline's ``fused.ply``).
+
+    Open3D keeps voxels whose accumulated weight is strictly *above* the threshold:
+    with one unit of weight per view, 0.5 keeps surfaces seen by >= 1 view, 1 by >= 2,
+    2 by >= 3.
+    """
+    return np.asarray(tsdf.mesh(weight_threshold=float(weight_threshold)).vertices, np.float64)
+
+
+def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
+                weight_thresholds: Iterable[float], **kw) -> dict[float, np.ndarray]:
+    """:func:`tsdf_from_depths` then :func:`extract_points` at each threshold (SfM frame)."""
+    tsdf = tsdf_from_depths(depths, views, sparse_dir, **kw)
+    return {float(wt): extract_points(tsdf, wt) for wt in weight_thresholds}
 
 
 # --------------------------------------------------------------------------- metrics
@@ -301,6 +321,11 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
                           fractions: Iterable[float] = THRESHOLDS) -> dict:
     """Precision / recall / F at each fraction of the GT diagonal.
 
+    Same definitions as :func:`sfm_densify.metrics.fscore` (a point is correct when its
+    distance to the other set is below the threshold), computed with one pair of
+    nearest-neighbour queries for all thresholds and a KD-tree of the GT samples that
+    is built once per :class:`GroundTruth`.
+
     Parameters
     ----------
     points_gt : (N, 3) points already in the GT frame (metres).
@@ -309,21 +334,35 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
     -------
     dict ``{"n_points": N, "1%": {"threshold_m", "precision", "recall", "fscore"}, ...}``.
     """
-    out = {"n_points": int(len(points_gt))}
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_gt, np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    out = {"n_points": int(len(pts))}
+    if len(pts):
+        d_pred = gt.tree().query(pts, workers=-1)[0]
+        d_gt = cKDTree(pts).query(gt.points, workers=-1)[0]
     for f in fractions:
-        fs = fscore(points_gt, gt.points, f * gt.diagonal)
-        out[f"{100 * f:g}%"] = dict(threshold_m=fs.threshold, precision=fs.precision,
-                                    recall=fs.recall, fscore=fs.fscore)
+        thr = f * gt.diagonal
+        if len(pts) == 0:
+            p = r = 0.0
+        else:
+            p, r = float(np.mean(d_pred < thr)), float(np.mean(d_gt < thr))
+        fs = 0.0 if p + r == 0 else 2 * p * r / (p + r)
+        out[f"{100 * f:g}%"] = dict(threshold_m=thr, precision=p, recall=r, fscore=fs)
     return out
 
 
-def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3) -> dict:
+def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3,
+                 masks: Optional[dict[str, np.ndarray]] = None) -> dict:
     """Per-view and mean depth metrics of SfM-unit depth maps against GT.
 
     Parameters
     ----------
     depths : image name -> (H, W) z-depth in SfM units (0 = none), on the GT pixel grid.
     sim3 : SfM -> GT similarity; depths are multiplied by ``sim3.scale``.
+    masks : optional image name -> (H, W) bool; predictions outside are ignored (to
+        compare two methods on the pixels both predict).
 
     Returns
     -------
@@ -340,6 +379,8 @@ def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3) -> dict:
         if pred.shape != gt.shape:
             raise ValueError(f"depth of {name} is {pred.shape}, ground truth is {gt.shape}; "
                              "evaluation needs the views at their native (undistorted) size")
+        if masks is not None:
+            pred = np.where(masks[name], pred, 0)
         per_view[name] = depth_metrics(np.asarray(pred, np.float64) * sim3.scale, gt)
     vals = list(per_view.values())
     rel = [m["rel"] for m in vals if m["n"] > 0]
@@ -386,6 +427,8 @@ class Evaluator:
         logger.info("Sim3 SfM->GT: scale %.5f, centre rms %.2e m over %d cameras",
                     self.sim3.scale, self.sim3.rms, self.sim3.n)
         self._baselines = None
+        self._linear_tsdf = None
+        self._linear_depth = None
 
     def header(self) -> dict:
         return dict(sim3=self.sim3.todict(), gt_diagonal_m=self.gt.diagonal,
@@ -412,13 +455,17 @@ class Evaluator:
         return self.row(sparse, pts)
 
     def linear_rows(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
+        """Linear-interpolation baseline fused once, extracted at each threshold."""
         _, linear = self.baselines()
-        fused = fuse_depths(linear, self.views, self.scene.sparse_dir, weight_thresholds)
-        dep = depth_scores(linear, self.scene, self.sim3)
+        if self._linear_tsdf is None:
+            self._linear_tsdf = tsdf_from_depths(linear, self.views, self.scene.sparse_dir)
+            self._linear_depth = depth_scores(linear, self.scene, self.sim3)
+        dep = self._linear_depth
         out = {}
-        for wt, pts in fused.items():
-            out[wt] = dict(rel=dep["rel"], delta1=dep["delta1"], coverage=dep["coverage"],
-                           **reconstruction_scores(self.sim3.apply(pts), self.gt))
+        for wt in weight_thresholds:
+            pts = extract_points(self._linear_tsdf, wt)
+            out[float(wt)] = dict(rel=dep["rel"], delta1=dep["delta1"], coverage=dep["coverage"],
+                                  **reconstruction_scores(self.sim3.apply(pts), self.gt))
         return out
 
     def output_row(self, out_dir) -> dict:

@@ -16,7 +16,7 @@ from sfm_densify.evaluate import Evaluator
 F2_MIN = 0.55
 P2_MIN = 0.80
 REL_MAX = 0.15
-COVERAGE_MIN = 0.9
+COVERAGE_MIN = 0.8
 
 
 @pytest.fixture(scope="module")

@@ -162,3 +162,63 @@ def test_trimesh_input_matches_open3d():
     _, d1 = render_depth(m, K, P, 80, 60)
     _, d2 = render_depth(tm, K, P, 80, 60)
     np.testing.assert_allclose(d1, d2, rtol=1e-6)
+
+
+# ---------------------------------------------------------------- evaluation helpers
+
+
+def test_linear_interpolation_is_exact_on_a_plane_and_does_not_extrapolate():
+    from sfm_densify.evaluate import linear_interpolation
+
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([10, 10], [50, 30], (40, 2))
+    z = 2.0 + 0.01 * uv[:, 0] - 0.02 * uv[:, 1]
+    d = linear_interpolation(uv, z, 40, 60)
+    rows, cols = np.nonzero(d > 0)
+    np.testing.assert_allclose(d[rows, cols], 2.0 + 0.01 * (cols + 0.5) - 0.02 * (rows + 0.5), rtol=1e-5)
+    assert d[0, 0] == 0 and d[39, 59] == 0  # outside the hull
+    assert np.all(linear_interpolation(uv[:2], z[:2], 40, 60) == 0)
+
+
+def test_fit_sim3_and_backproject_known_transform():
+    from sfm_densify.evaluate import backproject, camera_center, fit_sim3
+
+    gt = {f"v{k}": P for k, P in enumerate(camera_poses("tiny", 0))}
+    s, t = 0.37, np.array([1.0, -2.0, 0.5])
+    c, sn = np.cos(0.7), np.sin(0.7)
+    R = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1.0]])
+    # SfM frame: X_sfm = R^T (X_gt - t) / s; a pose maps as [R_c R | (t_c + R_c t) / s]
+    sfm = {}
+    for n, P in gt.items():
+        Rc, tc = P[:, :3], P[:, 3]
+        sfm[n] = np.concatenate([Rc @ R, ((tc + Rc @ t) / s)[:, None]], 1)
+    sim = fit_sim3(sfm, gt)
+    assert sim.scale == pytest.approx(s, rel=1e-9) and sim.rms < 1e-9
+    np.testing.assert_allclose(sim.R, R, atol=1e-9)
+    # a depth map in SfM units back-projects onto the GT points once mapped
+    K = intrinsics("tiny")
+    r = Renderer(procedural_scene(0))
+    _, depth = r.render(K, gt["v0"], 320, 240, supersample=1)
+    X_gt = backproject(depth, K, gt["v0"])
+    X_sfm = backproject(depth / s, K, sfm["v0"])
+    np.testing.assert_allclose(sim.apply(X_sfm), X_gt, atol=1e-6)
+    np.testing.assert_allclose(camera_center(gt["v0"]), sim.apply(camera_center(sfm["v0"]))[0], atol=1e-9)
+
+
+def test_sample_mesh_density_and_visibility():
+    from sfm_densify.evaluate import sample_mesh, visible_mask
+
+    m = _plane_mesh([0, 0, 1], 3.0, half=1.0)  # 2 m x 2 m square at z = 3
+    pts = sample_mesh(np.asarray(m.vertices), np.asarray(m.triangles), 0.02)
+    assert len(pts) == pytest.approx(4.0 / 0.02**2, rel=1e-3)
+    np.testing.assert_allclose(pts[:, 2], 3.0)
+    assert np.all(np.abs(pts[:, :2]) <= 1.0 + 1e-12)
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    _, depth = render_depth(m, K, np.eye(3, 4), 100, 100)
+    seen = visible_mask(pts, [(K, np.eye(3, 4), depth)], rel_tol=1e-3)
+    # the camera sees |x|, |y| < 1.5 at z = 3: the whole square (up to the pixels on its
+    # border whose centre ray misses it)
+    inner = np.all(np.abs(pts[:, :2]) < 0.97, axis=1)
+    assert seen[inner].all() and seen.mean() > 0.98
+    # points 10 cm behind the plane are occluded
+    assert not visible_mask(pts + [0, 0, 0.1], [(K, np.eye(3, 4), depth)], rel_tol=1e-3).any()
