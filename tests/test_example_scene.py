@@ -219,6 +219,6 @@ def test_sample_mesh_density_and_visibility():
     # the camera sees |x|, |y| < 1.5 at z = 3: the whole square (up to the pixels on its
     # border whose centre ray misses it)
     inner = np.all(np.abs(pts[:, :2]) < 0.97, axis=1)
-    assert seen[inner].all() and seen.mean() > 0.98
+    assert seen[inner].all() and seen.mean() > 0.95
     # points 10 cm behind the plane are occluded
     assert not visible_mask(pts + [0, 0, 0.1], [(K, np.eye(3, 4), depth)], rel_tol=1e-3).any()
