@@ -222,3 +222,40 @@ def test_sample_mesh_density_and_visibility():
     assert seen[inner].all() and seen.mean() > 0.95
     # points 10 cm behind the plane are occluded
     assert not visible_mask(pts + [0, 0, 0.1], [(K, np.eye(3, 4), depth)], rel_tol=1e-3).any()
+
+
+# ---------------------------------------------------------------- SfM failures are loud
+
+
+def test_sfm_on_featureless_images_fails_loudly(tmp_path):
+    import cv2
+
+    from sfm_densify import example
+
+    img_dir = tmp_path / "images"
+    img_dir.mkdir()
+    names = [f"grey_{k}.png" for k in range(3)]
+    for n in names:
+        cv2.imwrite(str(img_dir / n), np.full((48, 64, 3), 128, np.uint8))
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    (tmp_path / "m").mkdir()
+    with pytest.raises(RuntimeError, match="SfM failed"):
+        example._run_sfm(tmp_path / "db.db", img_dir, names, K, tmp_path / "m", 1, 0)
+
+
+def test_too_few_registered_images_fails_loudly(tmp_path, monkeypatch):
+    from sfm_densify import example
+
+    class FewRegistered:
+        def num_reg_images(self):
+            return 2
+
+    monkeypatch.setitem(example.PRESETS, "tiny", example.Preset(n_views=4, width=64, height=48,
+                                                                arc_deg=40.0, supersample=1))
+    monkeypatch.setattr(example, "_run_sfm", lambda *a, **k: FewRegistered())
+    with pytest.raises(RuntimeError, match=r"registered only 2 of 4 rendered images"):
+        example.build_example(tmp_path / "ex", preset="tiny")
+    # nothing marks the folder as a finished example
+    assert not (tmp_path / "ex" / "gt" / "cameras.json").exists()
+    with pytest.raises(FileNotFoundError):
+        example.ExampleScene.at(tmp_path / "ex")
