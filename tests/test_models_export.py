@@ -85,3 +85,16 @@ def test_cli_help_and_small_export(tmp_path):
     assert r.exit_code != 0 and "multiples of 14" in r.output
     r = CliRunner().invoke(export_onnx, [str(tmp_path / "missing.pt"), str(out)])
     assert r.exit_code != 0 and "missing.pt: checkpoint not found" in r.output
+
+
+def test_dynamic_batch_export(tmp_path):
+    import onnxruntime as ort
+
+    from sfm_densify.models.export import build_model, torch_points
+
+    res = export_ldcm_onnx(None, tmp_path / "b.onnx", config="small", height=56, width=70, dynamic_batch=True)
+    a, b = example_inputs(56, 70, seed=1), example_inputs(56, 70, seed=2)
+    x = {k: np.concatenate([a[k], b[k]]) for k in a}
+    out = ort.InferenceSession(str(res.path), providers=["CPUExecutionProvider"]).run(None, x)[0]
+    ref = torch_points(build_model(None, "small", height=56, width=70), x)
+    assert out.shape == (2, 56, 70, 3) and np.abs(out - ref).max() < 1e-4
