@@ -486,8 +486,8 @@ def _build_hierarchy(CX0, CY0, D0, escale, coarsest):
     CX, CY, D = CX0, CY0, D0
     while True:
         hp, wp = CX.shape
-        DG = np.zeros((hp, wp), dtype=np.float32)
-        IV = np.zeros((hp, wp), dtype=np.float32)
+        DG = np.empty((hp, wp), dtype=np.float32)  # padding is never read
+        IV = np.empty((hp, wp), dtype=np.float32)
         _diag(CX, CY, D, DG, IV)
         CXs.append(CX)
         CYs.append(CY)
@@ -565,12 +565,12 @@ def _dense_solve(Lc, X, B, DG):
 
 
 @nb.njit(**_JIT)
-def _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu):
-    """Symmetric V-cycle with zero initial guess: Xs[0] ~ A^-1 Bs[0]. Pre-smoothing
-    red then black (nu times), post-smoothing black then red (its adjoint), so the
-    cycle is a symmetric positive definite preconditioner."""
+def _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, l0):
+    """Symmetric V-cycle from level l0 with zero initial guess: Xs[l0] ~ A^-1 Bs[l0].
+    Pre-smoothing red then black (nu times), post-smoothing black then red (its
+    adjoint), so the cycle is a symmetric positive definite preconditioner."""
     L = len(Xs)
-    for l in range(L - 1):
+    for l in range(l0, L - 1):
         X, B, CX, CY, IV = Xs[l], Bs[l], CXs[l], CYs[l], IVs[l]
         _rb_first(X, B, IV, 0)
         _rb_sweep(X, B, CX, CY, IV, 1)
@@ -579,7 +579,7 @@ def _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu):
             _rb_sweep(X, B, CX, CY, IV, 1)
         _restrict_residual(X, B, CX, CY, DGs[l], Bs[l + 1], 0)
     _dense_solve(Lc, Xs[L - 1], Bs[L - 1], DGs[L - 1])
-    for l in range(L - 2, -1, -1):
+    for l in range(L - 2, l0 - 1, -1):
         X, B, CX, CY, IV = Xs[l], Bs[l], CXs[l], CYs[l], IVs[l]
         _prolong_add(X, Xs[l + 1])
         for _ in range(nu):
@@ -588,25 +588,185 @@ def _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu):
 
 
 @nb.njit(**_JIT)
-def _matvec_dot(Q, P, CX, CY, DG):
-    """Q = A P (float64, exact operator); returns P . Q."""
+def _row_first(X, B, IV, i, w, color):
+    x0 = X[i]
+    b = B[i]
+    iv = IV[i]
+    for j in range(1, w + 1):
+        x0[j] = b[j] * iv[j] if ((i + j) & 1) == color else 0.0
+
+
+@nb.njit(**_JIT)
+def _row_relax(X, B, CX, CY, IV, i, w, color):
+    j0 = 1 if ((i + 1) & 1) == color else 2
+    x0 = X[i]
+    xm = X[i - 1]
+    xp = X[i + 1]
+    b = B[i]
+    cx = CX[i]
+    cy = CY[i]
+    cym = CY[i - 1]
+    iv = IV[i]
+    for t in range((w - j0) // 2 + 1):
+        j = j0 + 2 * t
+        x0[j] = (b[j] + cx[j - 1] * x0[j - 1] + cx[j] * x0[j + 1]
+                 + cym[j] * xm[j] + cy[j] * xp[j]) * iv[j]
+
+
+@nb.njit(**_JIT)
+def _pre_fused(X, B, CX, CY, IV, DG, Bc):
+    """One red-black pre-smoothing from a zero guess and the restriction of the
+    residual, in a single pass over the rows (red row t, black row t - 1 and the red
+    residual of row t - 2 depend only on rows already done). Equivalent to
+    _rb_first(0), _rb_sweep(1), _restrict_residual(0)."""
+    h = X.shape[0] - 2
+    w = X.shape[1] - 2
+    Bc[:, :] = 0.0
+    for t in range(1, h + 3):
+        if t <= h:
+            _row_first(X, B, IV, t, w, 0)
+        i = t - 1
+        if 1 <= i <= h:
+            _row_relax(X, B, CX, CY, IV, i, w, 1)
+        i = t - 2
+        if 1 <= i <= h:
+            j0 = 1 if ((i + 1) & 1) == 0 else 2
+            x0 = X[i]
+            xm = X[i - 1]
+            xp = X[i + 1]
+            b = B[i]
+            cx = CX[i]
+            cy = CY[i]
+            cym = CY[i - 1]
+            dg = DG[i]
+            bc = Bc[(i + 1) >> 1]
+            for s in range((w - j0) // 2 + 1):
+                j = j0 + 2 * s
+                bc[(j + 1) >> 1] += b[j] - (dg[j] * x0[j] - cx[j - 1] * x0[j - 1]
+                                            - cx[j] * x0[j + 1] - cym[j] * xm[j] - cy[j] * xp[j])
+
+
+@nb.njit(**_JIT)
+def _post_fused(X, Xc, B, CX, CY, IV, r, do_dot):
+    """Prolongation, black then red relaxation and (``do_dot``) the dot product r . X
+    in a single pass over the rows. Equivalent to _prolong_add, _rb_sweep(1),
+    _rb_sweep(0), _dot_rz(r, X); returns r . X (0 without ``do_dot``)."""
+    h = X.shape[0] - 2
+    w = X.shape[1] - 2
+    wc = Xc.shape[1] - 2
+    s = 0.0
+    for t in range(1, h + 3):
+        if t <= h:
+            x0 = X[t]
+            xc = Xc[(t + 1) >> 1]
+            for J in range(1, wc + 1):
+                v = xc[J]
+                x0[2 * J - 1] += v
+                if 2 * J <= w:
+                    x0[2 * J] += v
+        i = t - 1
+        if 1 <= i <= h:
+            _row_relax(X, B, CX, CY, IV, i, w, 1)
+        i = t - 2
+        if 1 <= i <= h:
+            _row_relax(X, B, CX, CY, IV, i, w, 0)
+            if do_dot:
+                x0 = X[i]
+                ri = r[i]
+                for j in range(1, w + 1):
+                    s += ri[j] * x0[j]
+    return s
+
+
+@nb.njit(**_JIT)
+def _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, r):
+    """Xs[0] = V-cycle applied to Bs[0] (= float32 r); returns r . Xs[0]."""
+    L = len(Xs)
+    if nu != 1:
+        _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, 0)
+        return _dot_rz(r, Xs[0])
+    for l in range(L - 1):
+        _pre_fused(Xs[l], Bs[l], CXs[l], CYs[l], IVs[l], DGs[l], Bs[l + 1])
+    _dense_solve(Lc, Xs[L - 1], Bs[L - 1], DGs[L - 1])
+    s = 0.0
+    for l in range(L - 2, -1, -1):
+        s = _post_fused(Xs[l], Xs[l + 1], Bs[l], CXs[l], CYs[l], IVs[l], r, l == 0)
+    if L == 1:
+        s = _dot_rz(r, Xs[0])
+    return s
+
+
+@nb.njit(**_JIT)
+def _row_matvec(Q, P, CX, CY, D, i, w):
+    q = Q[i]
+    p0 = P[i]
+    pm = P[i - 1]
+    pp = P[i + 1]
+    cx = CX[i]
+    cy = CY[i]
+    cym = CY[i - 1]
+    d = D[i]
+    s = 0.0
+    for j in range(1, w + 1):
+        pj = np.float64(p0[j])
+        v = (np.float64(d[j]) * pj
+             + np.float64(cx[j - 1]) * (pj - np.float64(p0[j - 1]))
+             + np.float64(cx[j]) * (pj - np.float64(p0[j + 1]))
+             + np.float64(cym[j]) * (pj - np.float64(pm[j]))
+             + np.float64(cy[j]) * (pj - np.float64(pp[j])))
+        q[j] = v
+        s += pj * v
+    return s
+
+
+@nb.njit(**_JIT)
+def _row_matvec32(Q, P, CX, CY, D, i, w):
+    # float32 arithmetic (the differences p_j - p_n are exact for nearby values);
+    # only the dot product accumulates in float64
+    q = Q[i]
+    p0 = P[i]
+    pm = P[i - 1]
+    pp = P[i + 1]
+    cx = CX[i]
+    cy = CY[i]
+    cym = CY[i - 1]
+    d = D[i]
+    s = 0.0
+    for j in range(1, w + 1):
+        pj = p0[j]
+        v = (d[j] * pj + cx[j - 1] * (pj - p0[j - 1]) + cx[j] * (pj - p0[j + 1])
+             + cym[j] * (pj - pm[j]) + cy[j] * (pj - pp[j]))
+        q[j] = v
+        s += np.float64(pj) * np.float64(v)
+    return s
+
+
+@nb.njit(**_JIT)
+def _matvec_dot(Q, P, CX, CY, D):
+    """Q = A P in float64 with the float32-stored weights; returns P . Q."""
     h = P.shape[0] - 2
     w = P.shape[1] - 2
     s = 0.0
     for i in range(1, h + 1):
-        q = Q[i]
-        p0 = P[i]
-        pm = P[i - 1]
-        pp = P[i + 1]
-        cx = CX[i]
-        cy = CY[i]
-        cym = CY[i - 1]
-        dg = DG[i]
-        for j in range(1, w + 1):
-            v = (dg[j] * p0[j] - cx[j - 1] * p0[j - 1] - cx[j] * p0[j + 1]
-                 - cym[j] * pm[j] - cy[j] * pp[j])
-            q[j] = v
-            s += p0[j] * v
+        s += _row_matvec(Q, P, CX, CY, D, i, w)
+    return s
+
+
+@nb.njit(**_JIT)
+def _p_update_matvec(P, Z, beta, Q, CX, CY, D):
+    """P = Z + beta P, then Q = A P (all float32); returns P . Q. One pass: row t of
+    P is updated before row t - 1 of Q is formed."""
+    h = P.shape[0] - 2
+    w = P.shape[1] - 2
+    s = 0.0
+    for t in range(1, h + 2):
+        if t <= h:
+            pi = P[t]
+            zi = Z[t]
+            for j in range(1, w + 1):
+                pi[j] = zi[j] + beta * pi[j]
+        if t >= 2:
+            s += _row_matvec32(Q, P, CX, CY, D, t - 1, w)
     return s
 
 
@@ -623,7 +783,7 @@ def _cg_update(x, r, p, q, a, B0):
         qi = q[i]
         bi = B0[i]
         for j in range(1, w + 1):
-            xi[j] += a * pi[j]
+            xi[j] += a * np.float64(pi[j])
             v = ri[j] - a * qi[j]
             ri[j] = v
             bi[j] = v
@@ -645,80 +805,98 @@ def _dot_rz(r, Z):
 
 
 @nb.njit(**_JIT)
-def _p_update(p, Z, beta):
-    h = p.shape[0] - 2
-    w = p.shape[1] - 2
-    for i in range(1, h + 1):
-        pi = p[i]
-        zi = Z[i]
-        for j in range(1, w + 1):
-            pi[j] = zi[j] + beta * pi[j]
+def _true_residual(r, x, b, q, CX, CY, D, B0):
+    """r = b - A x in float64 (B0 = float32 r); returns |r|^2."""
+    _matvec_dot(q, x, CX, CY, D)
+    hp, wp = x.shape
+    s = 0.0
+    for i in range(hp):
+        for j in range(wp):
+            v = b[i, j] - q[i, j]
+            r[i, j] = v
+            B0[i, j] = v
+            s += v * v
+    return s
 
 
 @nb.njit(**_JIT)
-def _pcg(x, b, CX64, CY64, DG64, CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, rtol, maxiter):
-    """Multigrid-preconditioned CG on the fine level (padded float64 x, b). Stops when
-    ||b - A x||_2 <= rtol ||b||_2. Returns the number of iterations."""
+def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, rtol, maxiter):
+    """Multigrid-preconditioned CG on the fine level. x, b: padded float64; CX, CY, D:
+    the padded float32 fine weights (the system as stored). Residual and iterate are
+    float64; search directions and A p are float32, so the recursive residual may
+    drift: on convergence the true residual is recomputed in float64 and CG restarts
+    from it unless ||b - A x||_2 <= rtol ||b||_2. Returns the number of iterations."""
     hp, wp = x.shape
     r = np.zeros((hp, wp))
-    p = np.zeros((hp, wp))
     q = np.zeros((hp, wp))
-    _matvec_dot(q, x, CX64, CY64, DG64)
-    B0 = Bs[0]
-    Z = Xs[0]
+    q32 = np.zeros((hp, wp), dtype=np.float32)
+    p = np.zeros((hp, wp), dtype=np.float32)
     bn2 = _dot_rz(b, b)
     if bn2 == 0.0:
         x[:, :] = 0.0
         return 0
-    for i in range(hp):
-        for j in range(wp):
-            r[i, j] = b[i, j] - q[i, j]
-            B0[i, j] = r[i, j]
-    rn2 = _dot_rz(r, r)
     tol2 = rtol * rtol * bn2
-    if rn2 <= tol2:
-        return 0
-    _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu)
-    for i in range(hp):
-        for j in range(wp):
-            p[i, j] = Z[i, j]
-    rz = _dot_rz(r, Z)
+    B0 = Bs[0]
+    Z = Xs[0]
     it = 0
+    first = True
     while it < maxiter:
-        it += 1
-        pq = _matvec_dot(q, p, CX64, CY64, DG64)
-        if not pq > 0.0:
-            break
-        a = rz / pq
-        rn2 = _cg_update(x, r, p, q, a, B0)
+        if first and not np.any(x):
+            # zero initial guess: r = b without a product
+            rn2 = 0.0
+            for i in range(hp):
+                for j in range(wp):
+                    r[i, j] = b[i, j]
+                    B0[i, j] = b[i, j]
+            rn2 = bn2
+        else:
+            rn2 = _true_residual(r, x, b, q, CX, CY, D, B0)
+        first = False
         if rn2 <= tol2:
             break
-        _vcycle(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu)
-        rz_new = _dot_rz(r, Z)
-        beta = rz_new / rz
-        rz = rz_new
-        _p_update(p, Z, beta)
+        rz = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, r)
+        beta = 0.0
+        while it < maxiter:
+            it += 1
+            pq = _p_update_matvec(p, Z, beta, q32, CX, CY, D)
+            if not pq > 0.0:
+                break
+            a = rz / pq
+            rn2 = _cg_update(x, r, p, q32, a, B0)
+            if rn2 <= tol2:
+                break
+            rz_new = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, r)
+            beta = rz_new / rz
+            rz = rz_new
+        if not pq > 0.0:
+            break
     return it
+
+
+@nb.njit(**_JIT)
+def _solve_mg(CX, CY, D, b, escale, coarsest, nu, rtol, maxiter):
+    """Build the hierarchy and run the preconditioned CG, all in compiled code (typed
+    lists never cross into Python). Returns (r padded float64, iterations, levels)."""
+    CXs, CYs, DGs, IVs, Xs, Bs, Lc = _build_hierarchy(CX, CY, D, escale, coarsest)
+    x = np.zeros(b.shape)
+    it = _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, nu, rtol, maxiter)
+    return x, it, len(Xs)
 
 
 # --------------------------------------------------------------------------- system
 
 
 @nb.njit(**_JIT)
-def _assemble(Dr, vm, conf, has_conf, alpha, beta, floor, logscale, global_fit, eps,
-              F, CX, CY, D):
-    """F = log of the globally aligned prior (or log D_r + logscale); padded edge
-    weights CX, CY (c_pq = (c_p + c_q) / 2 between valid 4-neighbours) and D = eps on
-    valid pixels. Outputs must be zero-initialised."""
-    H, W = Dr.shape
+def _assemble(vm, conf, has_conf, eps, F, CX, CY, D):
+    """Padded edge weights CX, CY (c_pq = (c_p + c_q) / 2 between valid 4-neighbours),
+    D = eps on valid pixels (outputs zero-initialised); F (the log prior) is set to 0
+    outside ``vm``."""
+    H, W = vm.shape
     for i in range(H):
         for j in range(W):
             if not vm[i, j]:
+                F[i, j] = 0.0
                 continue
-            if global_fit:
-                F[i, j] = math.log(max(alpha * Dr[i, j] + beta, floor))
-            else:
-                F[i, j] = math.log(Dr[i, j]) + logscale
             D[i + 1, j + 1] = eps
             c = conf[i, j] if has_conf else 1.0
             if j + 1 < W and vm[i, j + 1]:
@@ -742,11 +920,16 @@ def _scatter_anchors(D, Bp, vm, ys, xs, wa, res, oy, ox):
 
 
 @nb.njit(**_JIT)
-def _finish(F, Xp, vm, out):
+def _log_result(F, Xp, vm, out):
+    """out = float32(F + r) on valid pixels, -inf elsewhere (exp gives 0 there)."""
     H, W = F.shape
     for i in range(H):
+        f = F[i]
+        x = Xp[i + 1]
+        v = vm[i]
+        o = out[i]
         for j in range(W):
-            out[i, j] = math.exp(F[i, j] + Xp[i + 1, j + 1]) if vm[i, j] else 0.0
+            o[j] = f[j] + x[j + 1] if v[j] else -np.inf
 
 
 def _footprint(radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -774,13 +957,14 @@ def poisson_system(
     -------
     dict with
         ``f`` (H, W) float64: log of the globally aligned depth (0 outside ``valid``);
-        ``cx`` (H, W) float64: weight of the edge (i, j)-(i, j+1), 0 on the last column;
-        ``cy`` (H, W) float64: weight of the edge (i, j)-(i+1, j), 0 on the last row;
-        ``d`` (H, W) float64: diagonal data + eps term; ``b`` (H, W) float64: right-hand
+        ``cx`` (H, W) float32: weight of the edge (i, j)-(i, j+1), 0 on the last column;
+        ``cy`` (H, W) float32: weight of the edge (i, j)-(i+1, j), 0 on the last row;
+        ``d`` (H, W) float32: diagonal data + eps term; ``b`` (H, W) float64: right-hand
         side; ``valid`` (H, W) bool; ``alpha``, ``beta``: the global fit (depth space);
         ``n_points``: anchors used. The log correction r = x - f solves
-        (L_c + diag(d)) r = b. ``cx``, ``cy``, ``d``, ``b`` are views into padded
-        (H+2, W+2) arrays, also returned as ``cx_p``, ``cy_p``, ``d_p``, ``b_p``.
+        (L_c + diag(d)) r = b, with the weights exactly as stored (float32: a relative
+        rounding below 6e-8; both solvers use these values). ``cx``, ``cy``, ``d``, ``b``
+        are views into the arrays padded by one pixel, ``cx_p``, ``cy_p``, ``d_p``, ``b_p``.
     """
     relative_depth = np.asarray(relative_depth, dtype=np.float64)
     sparse_depth = np.asarray(sparse_depth, dtype=np.float64)
@@ -790,8 +974,8 @@ def poisson_system(
     H, W = relative_depth.shape
     vm = _valid_mask(relative_depth, valid)
     m = _sparse_mask(sparse_depth, vm)
-    w_full = _point_weights(weights, (H, W), m)
     if weights is not None:
+        w_full = _point_weights(weights, (H, W), m)
         m &= w_full > 0
     ys, xs = np.nonzero(m)
     n = len(ys)
@@ -799,7 +983,7 @@ def poisson_system(
         raise ValueError("poisson_align: no sparse point with a valid prior value (and weight > 0)")
     s_pts = sparse_depth[ys, xs]
     d_pts = relative_depth[ys, xs]
-    w_pts = w_full[ys, xs]
+    w_pts = np.ones(n) if weights is None else w_full[ys, xs]
 
     floor = logscale = 0.0
     if global_fit:
@@ -828,13 +1012,22 @@ def poisson_system(
             raise ValueError(f"gradient_confidence {conf.shape} must be {(H, W)}")
         conf, has_conf = np.where(np.isfinite(conf), np.maximum(conf, 0.0), 0.0), True
 
-    f = np.zeros((H, W))
-    cx_p = np.zeros((H + 2, W + 2))
-    cy_p = np.zeros((H + 2, W + 2))
-    d_p = np.zeros((H + 2, W + 2))
+    # Weights are stored in float32 (the multigrid works on them directly); the system
+    # both solvers solve is the one with these rounded weights (relative change < 6e-8).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if global_fit:
+            f = alpha * relative_depth
+            f += beta
+            np.maximum(f, floor, out=f)
+            np.log(f, out=f)
+        else:
+            f = np.log(relative_depth)
+            f += logscale
+    cx_p = np.zeros((H + 2, W + 2), dtype=np.float32)
+    cy_p = np.zeros((H + 2, W + 2), dtype=np.float32)
+    d_p = np.zeros((H + 2, W + 2), dtype=np.float32)
     b_p = np.zeros((H + 2, W + 2))
-    _assemble(relative_depth, vm, conf, has_conf, float(alpha), float(beta), floor, logscale,
-              bool(global_fit), float(eps), f, cx_p, cy_p, d_p)
+    _assemble(vm, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
     res = np.log(s_pts) - f[ys, xs]  # log residuals at the anchors
     oy, ox = _footprint(anchor_radius) if anchor_radius > 0 else (np.zeros(1, np.int64),) * 2
     _scatter_anchors(d_p, b_p, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
@@ -888,20 +1081,13 @@ def solve_poisson_system(
         info = dict(solver="direct", iterations=0, levels=1)
     elif solver == "multigrid":
         cx_p, cy_p, d_p, b_p = system["cx_p"], system["cy_p"], system["d_p"], system["b_p"]
-        dg_p = np.zeros_like(d_p)
-        iv_p = np.zeros_like(d_p)
-        _diag(cx_p, cy_p, d_p, dg_p, iv_p)
-        CXs, CYs, DGs, IVs, Xs, Bs, Lc = _build_hierarchy(
-            cx_p.astype(np.float32), cy_p.astype(np.float32), d_p.astype(np.float32),
-            np.float32(edge_scale), int(coarsest))
-        r_p = np.zeros((H + 2, W + 2))
-        it = _pcg(r_p, b_p, cx_p, cy_p, dg_p, CXs, CYs, DGs, IVs, Xs, Bs, Lc, int(smooth),
-                  float(rtol), int(maxiter))
+        r_p, it, levels = _solve_mg(cx_p, cy_p, d_p, b_p, np.float32(edge_scale), int(coarsest),
+                                    int(smooth), float(rtol), int(maxiter))
         if it >= maxiter:
             logger.warning("poisson multigrid: no convergence to rtol %.1e in %d iterations",
                            rtol, maxiter)
         r_p[1:-1, 1:-1][~vm] = 0.0
-        info = dict(solver="multigrid", iterations=int(it), levels=len(Xs))
+        info = dict(solver="multigrid", iterations=int(it), levels=int(levels))
     else:
         raise ValueError(f"solver must be 'multigrid' or 'direct', got {solver!r}")
     info["seconds"] = time.perf_counter() - t0
@@ -910,6 +1096,7 @@ def solve_poisson_system(
 
 def _solve_direct(cx, cy, d, b, vm) -> np.ndarray:
     """scipy spsolve of the same system over the valid pixels (the reference)."""
+    cx, cy, d = (np.asarray(a, dtype=np.float64) for a in (cx, cy, d))
     H, W = d.shape
     idx = -np.ones((H, W), dtype=np.int64)
     nv = int(vm.sum())
@@ -1023,7 +1210,8 @@ def poisson_align(
     else:
         r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, **solver_options)
     out = np.empty((H, W), dtype=np.float32)
-    _finish(f, r_p, vm, out)
+    _log_result(f, r_p, vm, out)
+    np.exp(out, out=out)
     if return_info:
         info = dict(info, alpha=system["alpha"], beta=system["beta"],
                     n_points=system["n_points"], setup_seconds=t1 - t0,

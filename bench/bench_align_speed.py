@@ -1,0 +1,282 @@
+"""Exactness and speed of the multigrid Poisson alignment against scipy's spsolve.
+
+Prints three tables:
+
+1. Exactness: max |log D_multigrid - log D_direct| over the valid pixels, for sparse
+   patterns (uniform random, LiDAR lines, ORB keypoints, one tight cluster) at 1, 2,
+   100 and 5000 points, plus variants (anchor footprint, gradient confidence, holes,
+   heavy lam, random weights). Pass: <= 1e-4. One point is the documented fallback.
+2. Speed at 480x640: median wall time of ``poisson_align`` (multigrid, default rtol)
+   per view, and ``scipy.sparse.linalg.spsolve`` on the same assembled system in the
+   same run, with the ratio; pyamg (smoothed aggregation + CG) for comparison.
+3. Growth: the same at 960x1280.
+
+The view is ``ldcm_sample_1`` of ../shared/data/rgbd when present (ground truth +
+image), otherwise a synthetic scene; the prior is the ground truth bent by a smooth
+multiplicative field and blurred (so the correction is far from constant).
+
+Usage: python bench/bench_align_speed.py [--quick] [--data PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sfm_densify.align import poisson_align, poisson_system, solve_poisson_system  # noqa: E402
+from sfm_densify.patterns import keypoints, lidar_lines  # noqa: E402
+
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "rgbd"
+
+
+def uptime() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split()[:3].__str__()
+    except OSError:
+        return "n/a"
+
+
+def load_view(data: Path):
+    """(gt (H, W) metres, image (H, W, 3) uint8 or None, source name)."""
+    s = data / "ldcm_sample_1"
+    if (s / "gt_depth.npy").exists():
+        import cv2
+
+        gt = np.load(s / "gt_depth.npy").astype(np.float64)
+        img = cv2.cvtColor(cv2.imread(str(s / "image.png")), cv2.COLOR_BGR2RGB)
+        return gt, img, "ldcm_sample_1"
+    print(f"[note] {s} not found: using a synthetic 480x640 scene")
+    H, W = 480, 640
+    yy, xx = np.mgrid[:H, :W].astype(np.float64)
+    gt = 2.0 + 0.8 * np.sin(xx / 40.0) * np.cos(yy / 55.0) + 2.0 * yy / H
+    gt[100:300, 200:420] = 1.5 + 0.002 * xx[100:300, 200:420]
+    rng = np.random.default_rng(0)
+    img = np.clip(127 + 60 * np.sin(xx / 7) * np.sin(yy / 9) + rng.normal(0, 20, (H, W)), 0, 255)
+    img = np.repeat(img.astype(np.uint8)[..., None], 3, axis=2)
+    return gt, img, "synthetic"
+
+
+def make_prior(gt: np.ndarray) -> np.ndarray:
+    """Dense relative depth: holes filled, smooth multiplicative bend, slight blur."""
+    import cv2
+    from scipy import ndimage
+
+    H, W = gt.shape
+    ok = np.isfinite(gt) & (gt > 0)
+    idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+    d = gt[tuple(idx)]
+    yy, xx = np.mgrid[:H, :W] / max(H, W)
+    bend = np.exp(0.15 * np.sin(3.0 * xx + 1.0) * np.cos(2.0 * yy))
+    return cv2.GaussianBlur(d * bend, (0, 0), 1.5) * 0.5 + 0.2
+
+
+def pattern_points(name: str, n: int, gt, img, seed=0):
+    """(H, W) sparse depth with about n points of the named pattern (exact GT values)."""
+    rng = np.random.default_rng(seed)
+    H, W = gt.shape
+    ok = np.isfinite(gt) & (gt > 0)
+    if name == "random":
+        cand = np.flatnonzero(ok)
+    elif name == "lidar":
+        cand = np.flatnonzero(lidar_lines(gt, 64) > 0)
+    elif name == "orb":
+        cand = np.flatnonzero(keypoints(img, gt, detector="orb", max_points=max(2 * n, 500)) > 0)
+    elif name == "cluster":
+        side = int(max(24, np.ceil(np.sqrt(4 * n))))
+        box = np.zeros((H, W), bool)
+        box[40:40 + side, 60:60 + side] = True
+        cand = np.flatnonzero(ok & box)
+    else:
+        raise ValueError(name)
+    pick = rng.choice(cand, size=min(n, len(cand)), replace=False)
+    s = np.zeros((H, W))
+    s.flat[pick] = gt.flat[pick] * (1 + 0.01 * rng.standard_normal(len(pick)))
+    return s
+
+
+def logdiff(a, b):
+    m = (a > 0) & (b > 0)
+    if not np.array_equal(a > 0, b > 0):
+        return float("inf")
+    return float(np.max(np.abs(np.log(a[m].astype(np.float64)) - np.log(b[m].astype(np.float64)))))
+
+
+def median_time(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts)), float(np.min(ts))
+
+
+def compile_time() -> str:
+    """First-call time in a fresh interpreter with an empty numba cache, then cached."""
+    code = (
+        "import time, numpy as np; t=time.perf_counter();"
+        "from sfm_densify.align import poisson_align;"
+        "d=np.ones((40,50)); s=np.zeros((40,50)); s[3,3]=1; s[30,40]=2; s[20,10]=1.5;"
+        "poisson_align(d,s); print('%.1f' % (time.perf_counter()-t))"
+    )
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=tmp, PYTHONPATH=str(ROOT))
+        for _ in range(2):
+            r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                               text=True, cwd=ROOT)
+            out.append(r.stdout.strip() or "?")
+    return f"import + first call: {out[0]} s with an empty numba cache (compile), {out[1]} s cached"
+
+
+def exactness_table(gt, img, prior, quick):
+    print("\n== Exactness: multigrid (default rtol 1e-6) vs direct spsolve, same system ==")
+    print(f"{'pattern':<10}{'points':>8}{'variant':>14}{'iters':>7}{'max|dlog|':>12}  result")
+    rows = []
+    counts = (1, 2, 100, 5000)
+    patterns = ("random", "lidar", "orb", "cluster")
+    if quick:
+        patterns = ("random", "lidar")
+    H, W = gt.shape
+    rng = np.random.default_rng(1)
+    for pat in patterns:
+        for n in counts:
+            s = pattern_points(pat, n, gt, img, seed=n)
+            rows.append((pat, s, "-", {}))
+    s500 = pattern_points("random", 500, gt, img, seed=7)
+    gx = np.abs(np.gradient(img.astype(np.float64).mean(2))[1])
+    conf = 1.0 / (1.0 + gx / 10.0)
+    holes = np.ones((H, W), bool)
+    holes[150:260, 100:330] = False
+    w = np.zeros((H, W))
+    w[s500 > 0] = rng.uniform(0.1, 10.0, int((s500 > 0).sum()))
+    variants = [("disk r=2", dict(anchor_radius=2.0)), ("confidence", dict(gradient_confidence=conf)),
+                ("holes", dict(valid=holes)), ("lam=100", dict(lam=100.0)), ("weights", dict(weights=w))]
+    if quick:
+        variants = variants[:2]
+    for name, kw in variants:
+        rows.append(("random", s500, name, kw))
+    worst = 0.0
+    for pat, s, var, kw in rows:
+        n = int((s > 0).sum())
+        fast, info = poisson_align(prior, s, return_info=True, **kw)
+        ref = poisson_align(prior, s, solver="direct", **kw)
+        dl = logdiff(fast, ref)
+        worst = max(worst, dl) if n > 1 else worst
+        res = "fallback (scale only)" if n == 1 else ("PASS" if dl <= 1e-4 else "FAIL")
+        print(f"{pat:<10}{n:>8}{var:>14}{info['iterations']:>7}{dl:>12.2e}  {res}")
+    print(f"worst max|dlog| over >= 2 points: {worst:.2e} (target <= 1e-4)")
+
+
+def speed_rows(gt, img, prior, label, repeat_fast, repeat_direct, use_pyamg=True):
+    rows = []
+    for pat, n in (("random", 500), ("lidar", 30000)):
+        s = pattern_points(pat, n, gt, img, seed=3)
+        npts = int((s > 0).sum())
+        poisson_align(prior, s)  # warm-up (compiled already; page-in)
+        t_fast, t_fast_min = median_time(lambda: poisson_align(prior, s), repeat_fast)
+        _, info = poisson_align(prior, s, return_info=True)
+        t_dir_total, _ = median_time(lambda: poisson_align(prior, s, solver="direct"), repeat_direct)
+        system = poisson_system(prior, s)
+        r_fast, _ = solve_poisson_system(system)
+        r_dir, _ = solve_poisson_system(system, solver="direct")
+        dl = float(np.max(np.abs(r_fast - r_dir)))
+        t_amg = float("nan")
+        if use_pyamg:
+            t_amg = pyamg_time(system, repeat_direct)
+        rows.append((label, pat, npts, t_fast, t_fast_min, info["iterations"], t_dir_total,
+                     t_amg, dl))
+    return rows
+
+
+def pyamg_time(system, repeat):
+    try:
+        import pyamg
+        import scipy.sparse as sp
+    except ImportError:
+        return float("nan")
+    from sfm_densify.align import _solve_direct  # noqa: F401  (same assembly as direct)
+
+    cx, cy, d, b, vm = (system[k] for k in ("cx", "cy", "d", "b", "valid"))
+    H, W = d.shape
+    idx = -np.ones((H, W), np.int64)
+    nv = int(vm.sum())
+    idx[vm] = np.arange(nv)
+
+    def build():
+        rows, cols, vals = [], [], []
+        diag = np.asarray(d[vm], np.float64).copy()
+        for c, a, bb in ((cx[:, :-1], idx[:, :-1], idx[:, 1:]), (cy[:-1, :], idx[:-1, :], idx[1:, :])):
+            e = (c > 0) & (a >= 0) & (bb >= 0)
+            pa, pb, ce = a[e], bb[e], np.asarray(c[e], np.float64)
+            rows += [pa, pb]
+            cols += [pb, pa]
+            vals += [-ce, -ce]
+            np.add.at(diag, pa, ce)
+            np.add.at(diag, pb, ce)
+        rows.append(np.arange(nv))
+        cols.append(np.arange(nv))
+        vals.append(diag)
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(nv, nv))
+
+    def run():
+        A = build()
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric")
+        return ml.solve(b[vm], tol=1e-6, accel="cg", maxiter=200)
+
+    return median_time(run, repeat)[0]
+
+
+def print_speed(rows):
+    print(f"{'size':<10}{'pattern':<8}{'points':>7}{'multigrid median':>17}{'(min)':>8}{'iters':>6}"
+          f"{'spsolve':>10}{'ratio':>8}{'pyamg SA':>10}{'max|dr|':>10}")
+    for label, pat, n, tf, tfm, it, td, ta, dl in rows:
+        print(f"{label:<10}{pat:<8}{n:>7}{tf * 1e3:>14.1f} ms{tfm * 1e3:>6.1f}  {it:>4}"
+              f"{td:>9.2f}s{td / tf:>7.0f}x{ta:>9.2f}s{dl:>10.1e}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--quick", action="store_true", help="fewer patterns and repeats")
+    args = ap.parse_args()
+
+    print(f"load average at start: {uptime()}  (2 cores shared)")
+    print(compile_time())
+    gt, img, src = load_view(args.data)
+    prior = make_prior(gt)
+    print(f"view: {src} {gt.shape[0]}x{gt.shape[1]}")
+    # compile / warm up in this process
+    poisson_align(prior, pattern_points("random", 100, gt, img))
+
+    exactness_table(gt, img, prior, args.quick)
+
+    print(f"\n== Speed per view (wall time; spsolve on the same assembled system, same run) ==")
+    print(f"load average: {uptime()}")
+    rep = 5 if args.quick else 21
+    rows = speed_rows(gt, img, prior, "480x640", rep, 1 if args.quick else 3)
+    print_speed(rows)
+
+    print(f"\n== Growth: 960x1280 (ground truth and prior upsampled x2) ==")
+    import cv2
+
+    gt2 = cv2.resize(gt, (gt.shape[1] * 2, gt.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+    img2 = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_LINEAR)
+    prior2 = make_prior(gt2)
+    rows2 = speed_rows(gt2, img2, prior2, "960x1280", 3 if args.quick else 7, 1, use_pyamg=False)
+    print_speed(rows2)
+    print(f"load average at end: {uptime()}")
+
+
+if __name__ == "__main__":
+    main()
