@@ -38,14 +38,14 @@ logger = logging.getLogger("bench_example")
 
 
 def _sweep_table(sweep: dict[str, dict[float, dict]]) -> str:
-    head = (f"{'method':<10} {'wt':>4} {'views':>5} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} | "
+    head = (f"{'method':<9} {'wt':>4} {'views':>5} | {'P@1%':>6} {'R@1%':>6} {'F@1%':>6} | "
             f"{'P@2%':>6} {'R@2%':>6} {'F@2%':>6} | {'points':>8}")
     lines = [head, "-" * len(head)]
     for method, rows in sweep.items():
         for wt, r in sorted(rows.items()):
             a, b = r["1%"], r["2%"]
             views = f">={int(np.floor(wt)) + 1}"
-            lines.append(f"{method:<10} {wt:4g} {views:>5} | {a['precision']:6.3f} {a['recall']:6.3f} {a['fscore']:6.3f} | "
+            lines.append(f"{method:<9} {wt:4g} {views:>5} | {a['precision']:6.3f} {a['recall']:6.3f} {a['fscore']:6.3f} | "
                          f"{b['precision']:6.3f} {b['recall']:6.3f} {b['fscore']:6.3f} | {r['n_points']:8d}")
     return "\n".join(lines)
 
@@ -111,11 +111,20 @@ def main(argv=None) -> int:
         "default pipeline": depth_scores(load_output_depths(result.out_dir, common), scene, ev.sim3, common),
         "linear interpolation": depth_scores(lin_depth, scene, ev.sim3, common),
     }
+    from sfm_densify.evaluate import load_points, recall_by_part
+
+    parts = {
+        "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt),
+        "linear interpolation": recall_by_part(ev.linear_points(wt), ev.gt),
+        "SfM points": recall_by_part(ev.sfm_points(), ev.gt),
+    }
     sweep = {}
     if sweep_wts:
         sweep["pipeline"] = ev.output_sweep(result.out_dir, sweep_wts)
         sweep["linear"] = {w: {k: v for k, v in linear[w].items() if k in ("1%", "2%", "n_points")}
                            for w in sweep_wts}
+        # the TSDF's ceiling: ground-truth depth maps through the same fusion
+        sweep["GT depth"] = ev.oracle_sweep(sweep_wts)
     timings["evaluate_s"] = time.perf_counter() - t0
 
     print(f"example: {scene.root} (preset {args.preset}, seed {args.seed}); SfM: "
@@ -132,14 +141,19 @@ def main(argv=None) -> int:
     print("\ndepth on the pixels both predict (inside the sparse points' convex hull):")
     for k, d in common_scores.items():
         print(f"  {k:<22} REL {d['rel']:.4f}  delta1 {d['delta1']:.3f}")
+    print("\nrecall at 2% of the diagonal by surface:")
+    for k, d in parts.items():
+        print(f"  {k:<22} " + "  ".join(f"{n} {v:.3f}" for n, v in d.items()))
     if sweep:
-        print("\nTSDF extraction weight threshold sweep (same depth maps, re-fused):")
+        print("\nTSDF extraction weight threshold sweep (each method's depth maps fused once, extracted "
+              "at each threshold; 'GT depth' = ground-truth depth through the same fusion):")
         print(_sweep_table(sweep))
     print("\ntimings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
 
     for r in rows.values():
         r.pop("per_view", None)
     out = dict(header=hdr, weight_threshold=wt, rows=rows,
+               recall_2pct_by_part=parts,
                depth_common_pixels={k: {"rel": d["rel"], "delta1": d["delta1"]}
                                     for k, d in common_scores.items()},
                sweep={m: {str(k): v for k, v in s.items()} for m, s in sweep.items()},

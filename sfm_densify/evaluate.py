@@ -353,6 +353,37 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
     return out
 
 
+def surface_parts(points_gt: np.ndarray, room_half: float = 4.5, tol: float = 0.01) -> np.ndarray:
+    """Label GT points of the example's room: 0 = floor, 1 = walls, 2 = objects.
+
+    Parameters
+    ----------
+    points_gt : (N, 3) GT frame, metres; ``room_half`` as in
+        :func:`sfm_densify.example.procedural_scene`; ``tol`` metres.
+    """
+    P = np.asarray(points_gt, np.float64)
+    lab = np.full(len(P), 2, np.int64)
+    lab[np.max(np.abs(P[:, :2]), axis=1) > room_half - tol] = 1
+    lab[P[:, 2] < tol] = 0
+    return lab
+
+
+PART_NAMES = ("floor", "walls", "objects")
+
+
+def recall_by_part(points_gt: np.ndarray, gt: GroundTruth, fraction: float = 0.02) -> dict:
+    """Recall at ``fraction`` of the GT diagonal on each part (floor / walls / objects)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_gt, np.float64).reshape(-1, 3)
+    lab = surface_parts(gt.points)
+    if len(pts) == 0:
+        return {n: 0.0 for n in PART_NAMES}
+    d = cKDTree(pts).query(gt.points, workers=-1)[0] < fraction * gt.diagonal
+    return {n: float(d[lab == k].mean()) if np.any(lab == k) else float("nan")
+            for k, n in enumerate(PART_NAMES)}
+
+
 def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3,
                  masks: Optional[dict[str, np.ndarray]] = None) -> dict:
     """Per-view and mean depth metrics of SfM-unit depth maps against GT.
@@ -457,6 +488,7 @@ class Evaluator:
     def linear_rows(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
         """Linear-interpolation baseline fused once, extracted at each threshold."""
         _, linear = self.baselines()
+        weight_thresholds = list(weight_thresholds)
         if self._linear_tsdf is None:
             self._linear_tsdf = tsdf_from_depths(linear, self.views, self.scene.sparse_dir)
             self._linear_depth = depth_scores(linear, self.scene, self.sim3)
@@ -467,6 +499,24 @@ class Evaluator:
             out[float(wt)] = dict(rel=dep["rel"], delta1=dep["delta1"], coverage=dep["coverage"],
                                   **reconstruction_scores(self.sim3.apply(pts), self.gt))
         return out
+
+    def linear_points(self, weight_threshold: float) -> np.ndarray:
+        """(N, 3) fused linear-interpolation baseline, GT frame."""
+        if self._linear_tsdf is None:
+            self.linear_rows([])
+        return self.sim3.apply(extract_points(self._linear_tsdf, weight_threshold))
+
+    def sfm_points(self) -> np.ndarray:
+        """(N, 3) SfM points, GT frame."""
+        return self.sim3.apply(np.array([p.xyz for p in self.rec.points3D.values()], np.float64))
+
+    def oracle_sweep(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
+        """Ground-truth depth (divided by the Sim3 scale) fused at the SfM poses: the ceiling
+        of TSDF fusion at each extraction threshold, with perfect per-view depth."""
+        depths = {n: (self.scene.gt_depth(n) / self.sim3.scale).astype(np.float32)
+                  for n in self.scene.image_names()}
+        fused = fuse_depths(depths, self.views, self.scene.sparse_dir, weight_thresholds)
+        return {wt: reconstruction_scores(self.sim3.apply(p), self.gt) for wt, p in fused.items()}
 
     def output_row(self, out_dir) -> dict:
         """Scores of a densify output folder (its depth maps and ``fused.ply``)."""
