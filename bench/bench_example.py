@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", default="0.5,1,2,3,5",
                     help="comma-separated extraction weight thresholds to sweep ('' = none); Open3D "
                          "keeps weight > threshold, so 0.5 = seen by >= 1 view, 1 = >= 2, 2 = >= 3")
-    ap.add_argument("--overwrite", action="store_true", help="rebuild the example and redo densify")
+    ap.add_argument("--overwrite", action="store_true", help="redo densify (do not resume OUT_DIR/dense)")
+    ap.add_argument("--rebuild-example", action="store_true", help="render and reconstruct the example again")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
     timings = {}
     t0 = time.perf_counter()
     scene = build_example(args.out_dir / "scene", preset=args.preset, seed=args.seed,
-                          overwrite=args.overwrite)
+                          overwrite=args.rebuild_example)
     timings["example_s"] = time.perf_counter() - t0
     opts = {}
     if args.weight_threshold is not None:
@@ -81,7 +82,8 @@ def main(argv=None) -> int:
     dense = args.out_dir / "dense"
     try:
         result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense,
-                                     overwrite=args.overwrite, progress=args.verbose, **opts)
+                                     overwrite=args.overwrite or args.rebuild_example,
+                                     progress=args.verbose, **opts)
     except sfm_densify.pipeline.DensifyError as exc:
         if "previous run" not in str(exc):
             raise
