@@ -52,10 +52,19 @@ def densify_options(f):
         click.option("--depth-max", type=float, default=None,
                      help="Depths beyond this are not fused, output units. Default: 1.5 x the 98th "
                           "percentile of SfM depths."),
-        click.option("--weight-threshold", type=float, default=2.0, show_default=True,
+        click.option("--weight-threshold", type=float, default=1.0, show_default=True,
                      help="TSDF extraction threshold: a surface is kept where its accumulated weight "
-                          "(the number of views that saw it) is strictly above this; 2 keeps surfaces "
-                          "seen by 3 or more views."),
+                          "(the number of views that saw it) is strictly above this; 1 keeps surfaces "
+                          "seen by 2 or more views."),
+        click.option("--consistency-views", type=int, default=4, show_default=True,
+                     help="Each view's depth is checked against this many neighbouring views (those "
+                          "sharing the most SfM points); 0 turns the check off."),
+        click.option("--min-support", type=int, default=1, show_default=True,
+                     help="Only pixels whose depth this many neighbours agree with are fused "
+                          "(0 = fuse every pixel). Per-pixel counts go to OUT/confidence/."),
+        click.option("--consistency-tol", type=float, default=0.02, show_default=True,
+                     help="Relative depth difference (fraction, 0.02 = 2%) under which a neighbour "
+                          "agrees with a pixel."),
         click.option("--max-image-size", type=int, default=-1, show_default=True,
                      help="Longest side of the undistorted views in pixels (-1 = native resolution)."),
         click.option("--min-points", type=int, default=3, show_default=True,

@@ -10,6 +10,9 @@ Layout of an output folder ``OUT``:
   with its extension and sub-folders, e.g. ``depth/left/0001.jpg.npy``.
 * ``OUT/depth/<image name>.png``: the same depth as a 16-bit PNG;
   depth = value * ``depth_unit`` from ``OUT/depth/png_scale.json`` (0 = no value).
+* ``OUT/confidence/<image name>.png``: uint8, how many neighbouring views agree
+  with each pixel's depth (multi-view consistency); fusion uses pixels with at
+  least ``min_support``.
 * ``OUT/sparse/``: COLMAP binary model of the output views (PINHOLE undistorted
   cameras, poses; no points), and ``OUT/cameras.json`` with K, cam_from_world,
   width and height per image.
@@ -29,7 +32,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .imageio import encode_png
+from .imageio import encode_png  # noqa: F401  (re-exported for writers of PNGs)
 
 PNG_SCALE_FILE = "png_scale.json"
 

@@ -198,3 +198,64 @@ class TSDFFusion:
         if mesh.has_vertex_normals():
             pcd.normals = mesh.vertex_normals
         return pcd
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """World points of every pixel centre.
+
+    Parameters
+    ----------
+    depth : (H, W) camera z, scene units (0 = none; those rows are still computed).
+    K : (3, 3) intrinsics, COLMAP pixel convention.
+    cam_from_world : (3, 4) pose.
+
+    Returns
+    -------
+    (H, W, 3) float64 points in the world frame.
+    """
+    H, W = depth.shape
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    z = depth.astype(np.float64)
+    Xc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    return (Xc - t) @ R  # R.T @ (Xc - t) per pixel
+
+
+def consistency_support(
+    depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+    neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rel_tol: float = 0.01,
+) -> np.ndarray:
+    """How many neighbouring views agree with each pixel's depth.
+
+    A pixel's 3D point is projected into each neighbour; the neighbour agrees when
+    its own depth at that pixel equals the point's depth there within ``rel_tol``
+    (relative). Depth edges that interpolation smeared disagree between views,
+    because each view's interpolation spans them differently.
+
+    Parameters
+    ----------
+    depth : (H, W) float32 camera z of the view, scene units, 0 = none.
+    K, cam_from_world : the view's (3, 3) intrinsics and (3, 4) pose.
+    neighbours : list of (depth_j (H_j, W_j), K_j, cam_from_world_j), same units.
+    rel_tol : relative depth tolerance.
+
+    Returns
+    -------
+    (H, W) uint8 count of agreeing neighbours (0 where the view has no depth).
+    """
+    X = backproject(depth, K, cam_from_world).reshape(-1, 3)
+    has = depth.ravel() > 0
+    support = np.zeros(depth.size, np.uint8)
+    for d_j, K_j, T_j in neighbours:
+        Xj = X[has] @ T_j[:, :3].T + T_j[:, 3]
+        z = Xj[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            col = np.floor(K_j[0, 0] * Xj[:, 0] / z + K_j[0, 2])
+            row = np.floor(K_j[1, 1] * Xj[:, 1] / z + K_j[1, 2])
+        Hj, Wj = d_j.shape
+        ok = (z > 0) & (col >= 0) & (col < Wj) & (row >= 0) & (row < Hj)
+        dj = np.zeros(len(z))
+        dj[ok] = d_j[row[ok].astype(np.int64), col[ok].astype(np.int64)]
+        agree = ok & (dj > 0) & (np.abs(z - dj) <= rel_tol * dj)
+        support[np.flatnonzero(has)[agree]] += 1
+    return support.reshape(depth.shape)

@@ -44,7 +44,10 @@ DEFAULT_OPTIONS: dict[str, Any] = dict(
     scale=None,                # metres per SfM unit; None = outputs in SfM units
     voxel_size=None,           # TSDF voxel edge (output units); None = from SfM depth statistics
     depth_max=None,            # TSDF maximum depth (output units); None = from SfM statistics
-    weight_threshold=2.0,      # TSDF extraction weight (about the number of views agreeing)
+    weight_threshold=1.0,      # TSDF extraction: accumulated weight (views) strictly above this
+    consistency_views=4,       # neighbours (most shared SfM points) each depth is checked against
+    min_support=1,             # pixels fused only if this many neighbours agree (0 = fuse all)
+    consistency_tol=0.02,      # relative depth difference under which a neighbour agrees
     device="auto",             # "cpu", "cuda" or "auto" for TSDF fusion and ONNX sessions
     mesh=True,                 # write OUT/mesh.ply
     max_views=None,            # process only the first N views (by name), None = all
@@ -54,7 +57,7 @@ DEFAULT_OPTIONS: dict[str, Any] = dict(
 _DEPTH_OPTIONS = ("prior", "refiner", "alignment", "lam", "holdout_fraction", "holdout_seed",
                   "min_points", "max_image_size", "scale")
 
-_OUTPUTS = ("depth", "sparse", "fused.ply", "mesh.ply", "report.json", "run.json", "cameras.json")
+_OUTPUTS = ("depth", "confidence", "sparse", "fused.ply", "mesh.ply", "report.json", "run.json", "cameras.json")
 
 
 class DensifyError(RuntimeError):
@@ -349,34 +352,70 @@ def densify(sparse_dir: Path | str, image_dir: Path | str, out_dir: Path | str, 
         raise DensifyError(f"no usable view in {sparse_dir} (see {out_dir / 'report.json'})")
 
     export.write_cameras(out_dir, usable, scale)
-    fused, mesh_path, fusion_info = _fuse(out_dir, usable, image_dir, stats, scale, opts, progress)
+    fused, mesh_path, fusion_info = _fuse(out_dir, usable, rec, image_dir, stats, scale, opts, progress,
+                                          report_views)
     totals = _totals(report_views, time.perf_counter() - t_start)
     totals.update(fusion_info)
     rep = save_report({"totals": totals})
     return Result(out_dir=out_dir, fused_ply=fused, mesh_ply=mesh_path, report=rep)
 
 
-def _fuse(out_dir: Path, views: list[View], image_dir: Path, stats: dict, scale: float,
-          opts: dict, progress: bool):
+class _DepthCache:
+    """A few views' depth maps read back from ``OUT/depth`` (least recently used dropped)."""
+
+    def __init__(self, out_dir: Path, size: int):
+        self.out_dir, self.size, self.items = out_dir, size, {}
+
+    def get(self, name: str) -> np.ndarray:
+        if name in self.items:
+            self.items[name] = self.items.pop(name)
+        else:
+            self.items[name] = np.load(export.depth_paths(self.out_dir, name)[0])
+            while len(self.items) > self.size:
+                self.items.pop(next(iter(self.items)))
+        return self.items[name]
+
+
+def _fuse(out_dir: Path, views: list[View], rec, image_dir: Path, stats: dict, scale: float,
+          opts: dict, progress: bool, report_views: dict):
     from tqdm import tqdm
 
-    from .fusion import TSDFFusion, fusion_params_from_stats
+    from .fusion import TSDFFusion, consistency_support, fusion_params_from_stats
+    from .scene import covisible_images
 
     params = fusion_params_from_stats(stats, scale=scale, voxel_size=opts["voxel_size"],
                                       depth_max=opts["depth_max"],
                                       weight_threshold=opts["weight_threshold"])
+    k, min_support = int(opts["consistency_views"]), int(opts["min_support"])
+    by_id = {v.image_id: v for v in views}
+    neighbours = covisible_images(rec, list(by_id), k=k) if k > 0 else {i: [] for i in by_id}
+    cache = _DepthCache(out_dir, size=2 * k + 2)
     t0 = time.perf_counter()
+    t_consistency = 0.0
     tsdf = TSDFFusion(params, device=opts["device"])
     for view in tqdm(views, desc="fusion", unit="view", disable=not progress):
-        depth = np.load(export.depth_paths(out_dir, view.name)[0])
+        depth = cache.get(view.name)
+        T = view.cam_from_world.copy()
+        T[:, 3] *= scale
+        if min_support > 0 and neighbours[view.image_id]:
+            t1 = time.perf_counter()
+            nb = []
+            for j in neighbours[view.image_id]:
+                Tj = by_id[j].cam_from_world.copy()
+                Tj[:, 3] *= scale
+                nb.append((cache.get(by_id[j].name), by_id[j].K, Tj))
+            support = consistency_support(depth, view.K, T, nb, rel_tol=opts["consistency_tol"])
+            export.write_bytes(out_dir / "confidence" / f"{view.name}.png", export.encode_png(support))
+            depth = np.where(support >= min_support, depth, 0).astype(np.float32)
+            entry = report_views.get(view.name, {})
+            entry["consistent_coverage"] = float((depth > 0).mean())
+            t_consistency += time.perf_counter() - t1
         try:
             color = load_view_image(view, image_dir)
         except (SceneError, ValueError):
             color = None
-        T = view.cam_from_world.copy()
-        T[:, 3] *= scale
         tsdf.integrate(depth, color, view.K, T)
-    t_integrate = time.perf_counter() - t0
+    t_integrate = time.perf_counter() - t0 - t_consistency
     t0 = time.perf_counter()
     mesh = tsdf.mesh()
     pcd = tsdf.point_cloud(mesh=mesh)
@@ -387,10 +426,13 @@ def _fuse(out_dir: Path, views: list[View], image_dir: Path, stats: dict, scale:
         mesh_path = out_dir / "mesh.ply"
         export.write_mesh(mesh_path, mesh)
     info = {
-        "fusion": {**asdict(params), "units": "metres" if opts["scale"] else "SfM units"},
+        "fusion": {**asdict(params), "units": "metres" if opts["scale"] else "SfM units",
+                   "consistency_views": k, "min_support": min_support,
+                   "consistency_tol": opts["consistency_tol"]},
         "fused_points": len(pcd.points), "mesh_vertices": len(mesh.vertices),
         "mesh_triangles": len(mesh.triangles),
-        "timings_s_fusion": {"integrate": t_integrate, "extract_and_write": time.perf_counter() - t0},
+        "timings_s_fusion": {"consistency": t_consistency, "integrate": t_integrate,
+                             "extract_and_write": time.perf_counter() - t0},
     }
     return fused, mesh_path, info
 

@@ -272,3 +272,25 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
         p98_depth=float(np.percentile(z, 98)), max_depth=float(z.max()),
         median_focal=float(np.median(focals)), extent=float(np.linalg.norm(hi - lo)),
     )
+
+
+def covisible_images(rec: pycolmap.Reconstruction, image_ids: list[int], k: int = 4,
+                     min_shared: int = 10) -> dict[int, list[int]]:
+    """The ``k`` images (among ``image_ids``) that share the most SfM points with each.
+
+    Returns
+    -------
+    image id -> list of up to k neighbour ids, most shared points first (ties by id);
+    neighbours share at least ``min_shared`` points.
+    """
+    wanted = set(image_ids)
+    shared: dict[int, dict[int, int]] = {i: {} for i in image_ids}
+    for p in rec.points3D.values():
+        ids = sorted({el.image_id for el in p.track.elements} & wanted)
+        for a in ids:
+            row = shared[a]
+            for b in ids:
+                if a != b:
+                    row[b] = row.get(b, 0) + 1
+    return {i: [j for j, n in sorted(shared[i].items(), key=lambda x: (-x[1], x[0]))
+                if n >= min_shared][:k] for i in image_ids}

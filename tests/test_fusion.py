@@ -78,3 +78,19 @@ def test_params_follow_sfm_units():
     assert pm.voxel_size == pytest.approx(p.voxel_size * 0.01)
     with pytest.raises(ValueError, match="voxel_size"):
         FusionParams(voxel_size=float("nan"))
+
+
+def test_consistency_support_counts_agreeing_views():
+    from sfm_densify.fusion import consistency_support
+
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    T0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    T1 = np.hstack([np.eye(3), np.array([[-0.2], [0], [0]])])  # camera moved 0.2 along +x
+    plane = np.full((60, 80), 2.0, np.float32)
+    wrong = plane.copy()
+    wrong[:, 40:50] = 1.5  # a smeared region: neither view sees a surface there
+    s = consistency_support(wrong, K, T0, [(plane, K, T1), (plane, K, T0)], rel_tol=0.01)
+    assert (s[:, 40:50] == 0).all()
+    assert (s[:, 12:38] == 2).all() and (s[:, 52:] == 2).all()
+    # view 1 sits 0.2 to the right: the left 10 pixels fall outside it, only view 0 agrees
+    assert (s[:, :9] == 1).all()
