@@ -29,11 +29,26 @@ with L_c the weighted graph Laplacian. The target field is exactly the discrete
 gradient of f, so r is a weighted harmonic membrane interpolation of the log
 residuals log S_i - f_i at the anchors and the result is D = exp(f + r).
 
-Solvers: ``solver="multigrid"`` (default) is conjugate gradients preconditioned by
-an aggregation multigrid V-cycle (2x2 aggregation, Galerkin coarse operators, red-black
-Gauss-Seidel, numba kernels), warm-started coarse to fine; memory is linear in the
-pixel count. ``solver="direct"`` factorises the same system with
-``scipy.sparse.linalg.spsolve`` and is the reference.
+Units: x, f, r are natural logs of depth (dimensionless); c_pq, lam, w_i and eps are
+dimensionless weights, so lam = 1 weighs one anchor like one unit-confidence edge.
+The weights are stored in float32 (relative rounding < 6e-8) and that rounded system
+is the one both solvers solve.
+
+Solvers
+-------
+``solver="multigrid"`` (default): conjugate gradients preconditioned by one symmetric
+aggregation-multigrid V-cycle per iteration: piecewise-constant 2x2 aggregation,
+Galerkin coarse operators (again 5-point stencils; their edges scaled by 0.5, which
+undoes the over-stiffness of plain aggregation), one red-black Gauss-Seidel sweep
+before and after the coarse correction, a dense Cholesky solve on the coarsest level
+(<= 100 pixels). Numba kernels (``cache=True``), each pass fused over the rows;
+hierarchy in float32, iterate and residual in float64, stopping on the true float64
+residual ||b - A r|| <= rtol ||b||. Memory is linear in the pixel count (about 100
+bytes per pixel in all). About 9 iterations for rtol = 1e-6 at 480x640, independent of the
+number of anchors. The first call in a fresh environment compiles the kernels (about
+10-15 s on the 2-core CI machine); later processes load them from numba's cache.
+``solver="direct"``: ``scipy.sparse.linalg.spsolve`` (SuperLU) on the same system, the
+reference.
 
 Isolated anchors and spikes
 ---------------------------
