@@ -9,10 +9,14 @@ Builds (or reuses) the example in ``OUT_DIR/scene`` (default ``./runs/example``)
 densifies it into ``OUT_DIR/dense`` (resumed if already there) and prints
 
 1. the table: rows = default pipeline, linear interpolation of the sparse depth
-   (fused with the same TSDF settings), SfM points; columns = mean per-view REL,
-   delta1, coverage, precision / recall / F at 1% and 2% of the GT diagonal;
-2. a sweep of the TSDF extraction weight threshold: the pipeline's depth maps (and
-   the baseline's) re-fused once and extracted at each threshold.
+   (fused by the pipeline's own fusion: a copy of the run with its depth maps swapped,
+   resumed), SfM points; columns = mean per-view REL, delta1, coverage, precision /
+   recall / F at 1% and 2% of the GT diagonal; then REL / delta1 on the pixels both
+   dense methods predict, and recall by surface (floor, walls, objects);
+2. a sweep of the TSDF extraction weight threshold (densify's ``weight_threshold``,
+   Open3D keeps weight > threshold) for the pipeline's depth maps, the same without
+   the multi-view consistency filter, the baseline, and ground-truth depth (the
+   fusion's ceiling), all through the pipeline's fusion.
 
 Everything is also written to ``OUT_DIR/bench.json``. See
 :mod:`sfm_densify.evaluate` for the protocol.
@@ -31,7 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sfm_densify.evaluate import Evaluator, format_table  # noqa: E402
+from sfm_densify.evaluate import (Evaluator, depth_scores, format_table, load_output_depths,  # noqa: E402
+                                  load_points, recall_by_part)
 from sfm_densify.example import build_example  # noqa: E402
 
 logger = logging.getLogger("bench_example")
@@ -57,7 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--weight-threshold", type=float, default=None,
                     help="TSDF extraction weight for the main table (default: densify's default)")
-    ap.add_argument("--sweep", default="0.5,1,2,3,5",
+    ap.add_argument("--sweep", default="0.5,1,2,3",
                     help="comma-separated extraction weight thresholds to sweep ('' = none); Open3D "
                          "keeps weight > threshold, so 0.5 = seen by >= 1 view, 1 = >= 2, 2 = >= 3")
     ap.add_argument("--overwrite", action="store_true", help="redo densify (do not resume OUT_DIR/dense)")
@@ -98,35 +103,42 @@ def main(argv=None) -> int:
     ev = Evaluator(scene)
     hdr = ev.header()
     sweep_wts = [float(x) for x in args.sweep.split(",") if x.strip()]
-    linear = ev.linear_rows(sorted(set(sweep_wts) | {wt}))
+    work = args.out_dir / "fusions"  # copies of the run, re-fused with other depth maps / thresholds
+    _, lin_depth = ev.baselines()
+    pipe_depth = load_output_depths(result.out_dir, scene.image_names())
+
+    def fuse(depths, tag, wts, **o):
+        """Scores of ``depths`` fused by the pipeline's own fusion at each threshold."""
+        return ev.pipeline_fusion_scores(depths, result.out_dir, work / tag, wts, **o)
+
+    lin_d = depth_scores(lin_depth, scene, ev.sim3)
     rows = {
         "default pipeline": ev.output_row(result.out_dir),
-        "linear interpolation": linear[wt],
+        "linear interpolation": dict(rel=lin_d["rel"], delta1=lin_d["delta1"], coverage=lin_d["coverage"],
+                                     **fuse(lin_depth, "linear", [wt])[wt]),
         "SfM points": ev.sfm_row(),
     }
-    # depth on the pixels that both the pipeline and the interpolation predict
-    from sfm_densify.evaluate import depth_scores, load_output_depths
-
-    _, lin_depth = ev.baselines()
-    common = {n: (d > 0) for n, d in lin_depth.items()}
-    common_scores = {
-        "default pipeline": depth_scores(load_output_depths(result.out_dir, common), scene, ev.sim3, common),
-        "linear interpolation": depth_scores(lin_depth, scene, ev.sim3, common),
-    }
-    from sfm_densify.evaluate import load_points, recall_by_part
-
     parts = {
         "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt),
-        "linear interpolation": recall_by_part(ev.linear_points(wt), ev.gt),
+        "linear interpolation": recall_by_part(ev.sim3.apply(load_points(work / "linear" / "fused.ply")), ev.gt),
         "SfM points": recall_by_part(ev.sfm_points(), ev.gt),
+    }
+    # depth on the pixels that both the pipeline and the interpolation predict
+    common = {n: (d > 0) for n, d in lin_depth.items()}
+    common_scores = {
+        "default pipeline": depth_scores(pipe_depth, scene, ev.sim3, common),
+        "linear interpolation": depth_scores(lin_depth, scene, ev.sim3, common),
     }
     sweep = {}
     if sweep_wts:
-        sweep["pipeline"] = ev.output_sweep(result.out_dir, sweep_wts)
-        sweep["linear"] = {w: {k: v for k, v in linear[w].items() if k in ("1%", "2%", "n_points")}
-                           for w in sweep_wts}
-        # the TSDF's ceiling: ground-truth depth maps through the same fusion
-        sweep["GT depth"] = ev.oracle_sweep(sweep_wts)
+        sweep["pipeline"] = fuse(pipe_depth, "pipeline", sweep_wts)
+        try:
+            sweep["pipe,nocons"] = fuse(pipe_depth, "pipeline_nocons", sweep_wts, min_support=0)
+        except TypeError as exc:  # a pipeline without the consistency filter
+            logger.warning("no consistency-free sweep: %s", exc)
+        sweep["linear"] = fuse(lin_depth, "linear", sweep_wts)
+        # the fusion's ceiling: ground-truth depth maps through the same fusion
+        sweep["GT depth"] = fuse(ev.gt_depths_sfm_units(), "gt_depth", sweep_wts)
     timings["evaluate_s"] = time.perf_counter() - t0
 
     print(f"example: {scene.root} (preset {args.preset}, seed {args.seed}); SfM: "
@@ -147,8 +159,9 @@ def main(argv=None) -> int:
     for k, d in parts.items():
         print(f"  {k:<22} " + "  ".join(f"{n} {v:.3f}" for n, v in d.items()))
     if sweep:
-        print("\nTSDF extraction weight threshold sweep (each method's depth maps fused once, extracted "
-              "at each threshold; 'GT depth' = ground-truth depth through the same fusion):")
+        print("\nTSDF extraction weight threshold sweep, every row fused by the pipeline's own fusion "
+              "(consistency filter + TSDF)\n'pipe,nocons' = the pipeline's depth with min_support=0 (no "
+              "consistency filter); 'GT depth' = ground-truth depth maps (the fusion's ceiling):")
         print(_sweep_table(sweep))
     print("\ntimings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
 

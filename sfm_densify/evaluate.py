@@ -314,6 +314,76 @@ def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
     return {float(wt): extract_points(tsdf, wt) for wt in weight_thresholds}
 
 
+def run_options(out_dir) -> dict:
+    """The densify options a finished output folder was made with (to fuse other depths alike).
+
+    Depth options come from ``OUT/run.json``'s signature, fusion options from
+    ``OUT/report.json`` (``totals.fusion``). Lengths stay in the run's units.
+    """
+    import json
+
+    out_dir = Path(out_dir)
+    sig = dict(json.loads((out_dir / "run.json").read_text())["signature"])
+    sig.pop("sparse_dir", None)
+    sig.pop("image_dir", None)
+    fusion = json.loads((out_dir / "report.json").read_text()).get("totals", {}).get("fusion", {})
+    for k in ("voxel_size", "depth_max", "weight_threshold", "consistency_views", "min_support",
+              "consistency_tol"):
+        if k in fusion:
+            sig[k] = fusion[k]
+    return sig
+
+
+def fuse_with_pipeline(depths: dict[str, np.ndarray], template_out, work_dir, sparse_dir, image_dir,
+                       **options) -> Path:
+    """Fuse arbitrary per-view depth maps exactly as :func:`sfm_densify.densify` fuses its own.
+
+    A copy of a finished run (``template_out``) gets its ``depth/<name>.npy`` replaced by
+    ``depths`` and is resumed: densify reuses every finished view and runs only its
+    fusion (multi-view consistency filter, TSDF, extraction) on them. Whatever the
+    pipeline's fusion does, the baseline gets the same.
+
+    Parameters
+    ----------
+    depths : image name -> (H, W) float32 z-depth in the run's units, 0 = none; one
+        for every view the template has.
+    template_out : a finished densify output of the same ``sparse_dir`` / ``image_dir``.
+    work_dir : folder to (re)create for the copy; its ``fused.ply`` is the result.
+    **options : densify options; default :func:`run_options` of the template (the
+        depth options must match the template's for the resume to be accepted).
+
+    Returns
+    -------
+    ``work_dir``.
+    """
+    import shutil
+
+    from . import densify
+
+    template_out, work_dir = Path(template_out), Path(work_dir)
+    opts = run_options(template_out)
+    opts.update(options)
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    work_dir.mkdir(parents=True)
+    for f in ("run.json", "report.json"):
+        shutil.copy2(template_out / f, work_dir / f)
+    src = template_out / "depth"
+    for npy in src.rglob("*.npy"):
+        name = npy.relative_to(src).as_posix()[: -len(".npy")]
+        if name not in depths:
+            raise KeyError(f"no depth given for view {name} (of {template_out})")
+        dst = work_dir / "depth" / f"{name}.npy"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        np.save(dst, np.asarray(depths[name], np.float32))
+    for f in src.rglob("*.json"):  # e.g. the PNG scale
+        dst = work_dir / "depth" / f.relative_to(src)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dst)
+    densify(sparse_dir, image_dir, work_dir, progress=False, **opts)
+    return work_dir
+
+
 # --------------------------------------------------------------------------- metrics
 
 
@@ -510,12 +580,27 @@ class Evaluator:
         """(N, 3) SfM points, GT frame."""
         return self.sim3.apply(np.array([p.xyz for p in self.rec.points3D.values()], np.float64))
 
+    def pipeline_fusion_scores(self, depths: dict[str, np.ndarray], template_out, work_dir,
+                               weight_thresholds: Iterable[float], **options) -> dict[float, dict]:
+        """Reconstruction scores of ``depths`` (SfM units) fused by the pipeline itself
+        (:func:`fuse_with_pipeline`), once per extraction threshold."""
+        out = {}
+        for wt in weight_thresholds:
+            fuse_with_pipeline(depths, template_out, work_dir, self.scene.sparse_dir,
+                               self.scene.image_dir, weight_threshold=float(wt), **options)
+            out[float(wt)] = reconstruction_scores(self.sim3.apply(load_points(Path(work_dir) / "fused.ply")),
+                                                   self.gt)
+        return out
+
+    def gt_depths_sfm_units(self) -> dict[str, np.ndarray]:
+        """Ground-truth depth divided by the Sim3 scale (SfM units), per image name."""
+        return {n: (self.scene.gt_depth(n) / self.sim3.scale).astype(np.float32)
+                for n in self.scene.image_names()}
+
     def oracle_sweep(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
         """Ground-truth depth (divided by the Sim3 scale) fused at the SfM poses: the ceiling
         of TSDF fusion at each extraction threshold, with perfect per-view depth."""
-        depths = {n: (self.scene.gt_depth(n) / self.sim3.scale).astype(np.float32)
-                  for n in self.scene.image_names()}
-        fused = fuse_depths(depths, self.views, self.scene.sparse_dir, weight_thresholds)
+        fused = fuse_depths(self.gt_depths_sfm_units(), self.views, self.scene.sparse_dir, weight_thresholds)
         return {wt: reconstruction_scores(self.sim3.apply(p), self.gt) for wt, p in fused.items()}
 
     def output_row(self, out_dir) -> dict:
@@ -543,7 +628,9 @@ def evaluate_output(scene, out_dir, *, weight_threshold: Optional[float] = None,
     scene : :class:`sfm_densify.example.ExampleScene`.
     out_dir : the densify output (``depth/<name>.npy`` in SfM units, ``fused.ply``).
     weight_threshold : TSDF extraction threshold for the linear-interpolation baseline;
-        default: the one the output's ``report.json`` says it used (else 2.0).
+        default: the one the output's ``report.json`` says it used (else 2.0). The
+        baseline is fused by the pipeline's own fusion (:func:`fuse_with_pipeline`),
+        or by plain TSDF fusion if that fails (``linear_fusion`` in the result says which).
     per_view : keep the per-view depth metrics in the result.
 
     Returns
@@ -562,12 +649,25 @@ def evaluate_output(scene, out_dir, *, weight_threshold: Optional[float] = None,
             rep = json.loads(rp.read_text())
             weight_threshold = rep.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0)
     ev = Evaluator(scene)
-    rows = dict(pipeline=ev.output_row(out_dir), linear=ev.linear_rows([weight_threshold])[float(weight_threshold)],
-                sfm_points=ev.sfm_row())
+    linear = ev.linear_rows([weight_threshold])[float(weight_threshold)]
+    linear_fusion = "pipeline"
+    try:
+        import tempfile
+
+        _, lin_depth = ev.baselines()
+        with tempfile.TemporaryDirectory(prefix="linear_") as tmp:
+            sc = ev.pipeline_fusion_scores(lin_depth, out_dir, Path(tmp) / "linear", [weight_threshold])
+        linear.update(sc[float(weight_threshold)])
+    except Exception as exc:  # an older/newer output layout: fall back to plain TSDF fusion
+        logger.warning("fusing the linear baseline like the pipeline failed (%s); "
+                       "using plain TSDF fusion for it", exc)
+        linear_fusion = "plain TSDF"
+    rows = dict(pipeline=ev.output_row(out_dir), linear=linear, sfm_points=ev.sfm_row())
     if not per_view:
         for r in rows.values():
             r.pop("per_view", None)
-    return dict(**ev.header(), weight_threshold=float(weight_threshold), rows=rows)
+    return dict(**ev.header(), weight_threshold=float(weight_threshold), linear_fusion=linear_fusion,
+                rows=rows)
 
 
 def format_table(rows: dict[str, dict]) -> str:
