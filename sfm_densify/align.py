@@ -1072,7 +1072,8 @@ def solve_poisson_system(
         Multigrid-preconditioned CG (numba) or ``scipy.sparse.linalg.spsolve`` (the
         reference: SuperLU on the valid pixels).
     rtol : float
-        Multigrid stopping rule ||b - A r||_2 <= rtol ||b||_2.
+        Multigrid stopping rule ||b - A r||_2 <= rtol ||b||_2 / max(1, max_i lam w_i)
+        (checked on the true float64 residual).
     maxiter : int
         PCG iteration cap (a warning is logged when it is reached).
     smooth : int
@@ -1096,8 +1097,11 @@ def solve_poisson_system(
         info = dict(solver="direct", iterations=0, levels=1)
     elif solver == "multigrid":
         cx_p, cy_p, d_p, b_p = system["cx_p"], system["cy_p"], system["d_p"], system["b_p"]
+        # b scales with the anchor weights while the error of the far field does not:
+        # tighten the tolerance by the heaviest anchor so heavy weights keep the accuracy
+        rtol_eff = float(rtol) / max(1.0, float(d_p.max()))
         r_p, it, levels = _solve_mg(cx_p, cy_p, d_p, b_p, np.float32(edge_scale), int(coarsest),
-                                    int(smooth), float(rtol), int(maxiter))
+                                    int(smooth), rtol_eff, int(maxiter))
         if it >= maxiter:
             logger.warning("poisson multigrid: no convergence to rtol %.1e in %d iterations",
                            rtol, maxiter)
