@@ -1,8 +1,11 @@
 """End to end on the tiny embedded example: render -> pycolmap SfM -> densify -> score vs GT.
 
 Thresholds were measured on the tiny preset (seed 0) with the default pipeline
-(weight_threshold 2): F@2% = 0.69, P@2% = 0.92, mean per-view REL = 0.094; they are set
-with margin so that small changes of the SfM (thread scheduling) do not flip them.
+(piecewise-planar prior, Poisson alignment, consistency filter, weight_threshold 1):
+F@2% = 0.715, P@2% = 0.942, mean per-view REL = 0.090, coverage 0.93 (earlier pipeline
+versions: F@2% 0.69-0.72, REL 0.089-0.094). They are set with margin so that small
+changes of the SfM (thread scheduling) or of the pipeline's tuning do not flip them,
+while a broken stage (wrong frame, units, pixel convention) does.
 """
 
 import json
