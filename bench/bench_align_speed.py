@@ -111,12 +111,17 @@ def logdiff(a, b):
     return float(np.max(np.abs(np.log(a[m].astype(np.float64)) - np.log(b[m].astype(np.float64)))))
 
 
-def median_time(fn, repeat):
-    ts = []
+def median_time(fn, repeat, cpu=False):
+    """(median, min) wall seconds, or with ``cpu`` (median wall, median thread CPU)."""
+    ts, cs = [], []
     for _ in range(repeat):
+        c = time.thread_time()
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+        cs.append(time.thread_time() - c)
+    if cpu:
+        return float(np.median(ts)), float(np.median(cs))
     return float(np.median(ts)), float(np.min(ts))
 
 
@@ -139,7 +144,7 @@ def compile_time() -> str:
 
 
 def exactness_table(gt, img, prior, quick):
-    print("\n== Exactness: multigrid (default rtol 1e-6) vs direct spsolve, same system ==")
+    print("\n== Exactness: multigrid (default rtol 1e-5) vs direct spsolve, same system ==")
     print(f"{'pattern':<10}{'points':>8}{'variant':>14}{'iters':>7}{'max|dlog|':>12}  result")
     rows = []
     counts = (1, 2, 100, 5000)
@@ -184,6 +189,7 @@ def speed_rows(gt, img, prior, label, repeat_fast, repeat_direct, use_pyamg=True
         npts = int((s > 0).sum())
         poisson_align(prior, s)  # warm-up (compiled already; page-in)
         t_fast, t_fast_min = median_time(lambda: poisson_align(prior, s), repeat_fast)
+        _, t_cpu = median_time(lambda: poisson_align(prior, s), max(3, repeat_fast // 3), cpu=True)
         _, info = poisson_align(prior, s, return_info=True)
         t_dir_total, _ = median_time(lambda: poisson_align(prior, s, solver="direct"), repeat_direct)
         system = poisson_system(prior, s)
@@ -193,7 +199,7 @@ def speed_rows(gt, img, prior, label, repeat_fast, repeat_direct, use_pyamg=True
         t_amg = float("nan")
         if use_pyamg:
             t_amg = pyamg_time(system, repeat_direct)
-        rows.append((label, pat, npts, t_fast, t_fast_min, info["iterations"], t_dir_total,
+        rows.append((label, pat, npts, t_fast, t_fast_min, t_cpu, info["iterations"], t_dir_total,
                      t_amg, dl))
     return rows
 
@@ -232,17 +238,21 @@ def pyamg_time(system, repeat):
     def run():
         A = build()
         ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric")
-        return ml.solve(b[vm], tol=1e-6, accel="cg", maxiter=200)
+        return ml.solve(b[vm], tol=1e-6, accel="cg", maxiter=200)  # (pyamg's default norm)
 
     return median_time(run, repeat)[0]
 
 
 def print_speed(rows):
-    print(f"{'size':<10}{'pattern':<8}{'points':>7}{'multigrid median':>17}{'(min)':>8}{'iters':>6}"
-          f"{'spsolve':>10}{'ratio':>8}{'pyamg SA':>10}{'max|dr|':>10}")
-    for label, pat, n, tf, tfm, it, td, ta, dl in rows:
-        print(f"{label:<10}{pat:<8}{n:>7}{tf * 1e3:>14.1f} ms{tfm * 1e3:>6.1f}  {it:>4}"
+    print(f"{'size':<10}{'pattern':<8}{'points':>7}{'multigrid median':>17}{'(min)':>8}{'cpu':>7}"
+          f"{'iters':>6}{'spsolve':>10}{'ratio':>8}{'pyamg SA':>10}{'max|dr|':>10}")
+    for label, pat, n, tf, tfm, tc, it, td, ta, dl in rows:
+        print(f"{label:<10}{pat:<8}{n:>7}{tf * 1e3:>14.1f} ms{tfm * 1e3:>6.1f}{tc * 1e3:>7.1f}  {it:>4}"
               f"{td:>9.2f}s{td / tf:>7.0f}x{ta:>9.2f}s{dl:>10.1e}")
+    print("(multigrid: median and min wall time of poisson_align over the repeats, and the median"
+          " CPU time of its thread; spsolve: median wall time of poisson_align(solver='direct');"
+          " ratio = spsolve / multigrid median; pyamg SA: assembly + smoothed-aggregation setup"
+          " + CG to 1e-6; max|dr|: largest difference of the log corrections)")
 
 
 def main():

@@ -236,7 +236,7 @@ def main():
     if not args.no_generated and args.views > 0:
         views += generated_views(args.views)
     print(f"views: {', '.join(v['name'] for v in views)}")
-    print(f"poisson: lam=1, eps=1e-6, rtol=1e-6; poisson+disk: anchor_radius={args.radius}")
+    print(f"poisson: lam=1, eps=1e-6, rtol=1e-5 (defaults); poisson+disk: anchor_radius={args.radius}")
 
     priors = ("controlled", "default") if args.prior == "both" else (args.prior,)
     out = {}

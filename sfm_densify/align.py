@@ -45,7 +45,7 @@ before and after the coarse correction, a dense Cholesky solve on the coarsest l
 hierarchy in float32, iterate and residual in float64, stopping on the true float64
 residual ||b - A r|| <= rtol ||b||. Memory is linear in the pixel count (about 100
 bytes per pixel in all). About 9 iterations for rtol = 1e-6 at 480x640, independent of the
-number of anchors. The first call in a fresh environment compiles the kernels (about
+number of anchors (8 for rtol = 1e-5). The first call in a fresh environment compiles the kernels (about
 10-15 s on the 2-core CI machine); later processes load them from numba's cache.
 ``solver="direct"``: ``scipy.sparse.linalg.spsolve`` (SuperLU) on the same system, the
 reference.
@@ -1057,7 +1057,7 @@ def solve_poisson_system(
     system: dict,
     *,
     solver: str = "multigrid",
-    rtol: float = 1e-6,
+    rtol: float = 1e-5,
     maxiter: int = 200,
     smooth: int = 1,
     coarsest: int = 100,
@@ -1158,7 +1158,7 @@ def poisson_align(
     anchor_radius: float = 0.0,
     global_fit: bool = True,
     solver: str = "multigrid",
-    rtol: float = 1e-6,
+    rtol: float = 1e-5,
     return_info: bool = False,
     **solver_options,
 ):
@@ -1196,8 +1196,9 @@ def poisson_align(
     solver : {"multigrid", "direct"}
         See :func:`solve_poisson_system`; ``solver_options`` are passed on to it.
     rtol : float
-        Relative residual of the multigrid solve; 1e-6 keeps the log depth within
-        about 1e-6 of the direct solve on the benchmark problems.
+        Relative residual of the multigrid solve (see :func:`solve_poisson_system`);
+        the default 1e-5 kept the log depth within 3e-6 of the direct solve on every
+        benchmark problem (1e-6: within 6e-7, about one more iteration).
     return_info : bool
         Also return a dict (alpha, beta, n_points, solver info, timings in seconds).
 
