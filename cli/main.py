@@ -59,7 +59,7 @@ def densify_options(f):
         click.option("--consistency-views", type=int, default=4, show_default=True,
                      help="Each view's depth is checked against this many neighbouring views (those "
                           "sharing the most SfM points); 0 turns the check off."),
-        click.option("--min-support", type=int, default=1, show_default=True,
+        click.option("--min-support", type=int, default=0, show_default=True,
                      help="Only pixels whose depth this many neighbours agree with are fused "
                           "(0 = fuse every pixel). Per-pixel counts go to OUT/confidence/."),
         click.option("--consistency-tol", type=float, default=0.02, show_default=True,

@@ -154,6 +154,9 @@ class TSDFFusion:
         import open3d.core as o3c
 
         depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
+        if not np.any((depth > 0) & (depth < self.params.depth_max)):
+            logger.info("a view has no depth within depth_max: nothing to integrate")
+            return  # Open3D aborts on a frame that touches no block
         Ko = np.asarray(K, dtype=np.float64).copy()
         Ko[0, 2] -= 0.5
         Ko[1, 2] -= 0.5
@@ -175,7 +178,11 @@ class TSDFFusion:
 
     def mesh(self, weight_threshold: Optional[float] = None):
         """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex colours and normals."""
+        import open3d as o3d
+
         wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
+        if self.n_integrated == 0:  # Open3D aborts on an empty grid
+            return o3d.geometry.TriangleMesh()
         mesh = canonical_mesh(self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy())
         if len(mesh.vertices) == 0:
             logger.warning("no surface has a TSDF weight above %.3g: the mesh is empty", wt)

@@ -46,7 +46,7 @@ DEFAULT_OPTIONS: dict[str, Any] = dict(
     depth_max=None,            # TSDF maximum depth (output units); None = from SfM statistics
     weight_threshold=1.0,      # TSDF extraction: accumulated weight (views) strictly above this
     consistency_views=4,       # neighbours (most shared SfM points) each depth is checked against
-    min_support=1,             # pixels fused only if this many neighbours agree (0 = fuse all)
+    min_support=0,             # pixels fused only if this many neighbours agree (0 = fuse all)
     consistency_tol=0.02,      # relative depth difference under which a neighbour agrees
     device="auto",             # "cpu", "cuda" or "auto" for TSDF fusion and ONNX sessions
     mesh=True,                 # write OUT/mesh.ply
@@ -397,7 +397,7 @@ def _fuse(out_dir: Path, views: list[View], rec, image_dir: Path, stats: dict, s
         depth = cache.get(view.name)
         T = view.cam_from_world.copy()
         T[:, 3] *= scale
-        if min_support > 0 and neighbours[view.image_id]:
+        if neighbours[view.image_id]:
             t1 = time.perf_counter()
             nb = []
             for j in neighbours[view.image_id]:
@@ -406,9 +406,10 @@ def _fuse(out_dir: Path, views: list[View], rec, image_dir: Path, stats: dict, s
                 nb.append((cache.get(by_id[j].name), by_id[j].K, Tj))
             support = consistency_support(depth, view.K, T, nb, rel_tol=opts["consistency_tol"])
             export.write_bytes(out_dir / "confidence" / f"{view.name}.png", export.encode_png(support))
-            depth = np.where(support >= min_support, depth, 0).astype(np.float32)
+            if min_support > 0:
+                depth = np.where(support >= min_support, depth, 0).astype(np.float32)
             entry = report_views.get(view.name, {})
-            entry["consistent_coverage"] = float((depth > 0).mean())
+            entry["consistent_coverage"] = float(((support >= max(min_support, 1)) & (depth > 0)).mean())
             t_consistency += time.perf_counter() - t1
         try:
             color = load_view_image(view, image_dir)

@@ -87,19 +87,19 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 
 def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int,
-                         *, image: Optional[np.ndarray] = None, max_ratio: float = np.inf
-                         ) -> np.ndarray:
+                         *, image: Optional[np.ndarray] = None, max_ratio: float = np.inf,
+                         edge_values: Optional[np.ndarray] = None) -> np.ndarray:
     """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
 
-    With an ``image``, triangles whose vertex values differ by more than a factor
-    ``max_ratio`` (they span a depth discontinuity, where a plane through them is
+    With an ``image``, triangles whose vertex ``edge_values`` (default: ``values``;
+    positive, e.g. depth) differ by more than a factor ``max_ratio`` (they span a depth discontinuity, where a plane through them is
     wrong) are filled edge-aware instead: each pixel takes the value of the vertex
     whose colour is closest to its own.
 
     Parameters
     ----------
     uv : (N, 2) pixel coordinates (COLMAP convention) of the samples.
-    values : (N,) positive sample values (disparity).
+    values : (N,) sample values.
     height, width : output size in pixels.
     image : (H, W, 3) uint8 RGB or None.
     max_ratio : vertex-value ratio above which a triangle counts as a discontinuity.
@@ -129,7 +129,8 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     vals = values[vert]
     flat = np.sum(bary * vals, axis=1)
     if image is not None and np.isfinite(max_ratio):
-        vmin, vmax = values[tri.simplices].min(1), values[tri.simplices].max(1)
+        ev = values if edge_values is None else np.asarray(edge_values, dtype=np.float64)
+        vmin, vmax = ev[tri.simplices].min(1), ev[tri.simplices].max(1)
         jump = (vmax > max_ratio * vmin)[s]
         if jump.any():
             img = image.reshape(-1, 3).astype(np.float32)
@@ -165,31 +166,45 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -
     return box(a) * guide + box(b)
 
 
+#: interpolation spaces of :class:`PlanarPrior`: (from depth, back to depth)
+_SPACES = {
+    "disparity": (lambda z: 1.0 / z, lambda x: 1.0 / x),
+    "depth": (lambda z: z, lambda x: x),
+    "log": (np.log, np.exp),
+}
+
+
 class PlanarPrior:
     """The embedded default prior: piecewise-planar completion of the sparse depth.
 
-    Needs no model file. The sparse disparity (1 / depth) is interpolated linearly
-    over the Delaunay triangulation of the observed pixels: inverse depth is an
-    affine function of the pixel on a 3D plane, so this is exact wherever a
-    triangle lies on one plane. Pixels outside the triangulation take the nearest
+    Needs no model file. The sparse depth is interpolated linearly over the
+    Delaunay triangulation of the observed pixels, in depth (default), log-depth or
+    disparity (1 / depth, exact on planar triangles since inverse depth is affine
+    in the pixel on a plane). Pixels outside the triangulation take the nearest
     observed value, up to ``max_extrapolation`` (a fraction of the image diagonal)
-    beyond the triangulation; farther pixels are invalid. It is returned as a
-    disparity prior (alignment fits it in disparity space).
+    beyond it; farther pixels are invalid. A disparity interpolation is returned as
+    a disparity prior (alignment fits it in disparity space), the others as depth.
 
-    Two image-guided variants are options, both off by default because they
-    measured worse (see README, "Embedded prior"):
+    Why depth space: on the embedded example (24 views), depth / log / disparity
+    gave REL 0.074 / 0.067 / 0.063 but F-score at 2% of the diagonal 0.967 / 0.942 /
+    0.916: across depth edges disparity interpolation pulls the background (the
+    floor, seen at grazing angles) towards the foreground, which REL (divided by
+    the true depth) punishes less than the 3D distance does.
 
-    * ``edge_ratio``: triangles whose vertex disparities differ by more than this
-      factor span a depth edge; their pixels take the vertex of the closest colour.
-      On the tiny example it raised precision at 1% from 0.84 to 0.93 but REL from
-      0.094 to 0.126.
-    * ``guide_radius``: a guided filter on the image smooths the log-disparity. On
-      lund's withheld SfM points it raised the median relative error from 1.5% to
-      3.6% (radius 0.01), since image edges there are mostly texture.
+    Two image-guided variants are options, off by default because they measured
+    worse (README, "Embedded prior"):
+
+    * ``edge_ratio``: triangles whose vertex values differ by more than this factor
+      span a depth edge; their pixels take the vertex of the closest colour (default
+      example: F at 2% 0.967 -> 0.855).
+    * ``guide_radius``: a guided filter on the image smooths the log map (lund's
+      withheld SfM points: median relative error 1.5% -> 3.6% at radius 0.01, since
+      image edges there are mostly texture).
 
     Parameters
     ----------
-    edge_ratio : disparity ratio marking a depth-edge triangle (inf = off).
+    space : "depth", "log" or "disparity": where the interpolation is linear.
+    edge_ratio : vertex depth ratio marking a depth-edge triangle (inf = off).
     max_extrapolation : how far beyond the triangulation the nearest value is used,
         as a fraction of the image diagonal (inf = everywhere).
     guide_radius : guided-filter radius as a fraction of the image diagonal (0 = off).
@@ -198,8 +213,11 @@ class PlanarPrior:
 
     name = "planar"
 
-    def __init__(self, edge_ratio: float = np.inf, max_extrapolation: float = 0.03,
+    def __init__(self, space: str = "depth", edge_ratio: float = np.inf, max_extrapolation: float = 0.03,
                  guide_radius: float = 0.0, guide_eps: float = 1e-3):
+        if space not in _SPACES:
+            raise ValueError(f"planar prior space must be one of {sorted(_SPACES)}, got {space!r}")
+        self.space = space
         self.edge_ratio = edge_ratio
         self.max_extrapolation = max_extrapolation
         self.guide_radius = guide_radius
@@ -212,26 +230,30 @@ class PlanarPrior:
         rows, cols = np.nonzero(known)
         if len(rows) == 0:
             raise ValueError("planar prior: the view has no sparse depth")
-        disp_sparse = np.zeros((H, W))
-        disp_sparse[known] = 1.0 / sparse_depth[known]
+        to_space, from_space = _SPACES[self.space]
+        in_space = np.zeros((H, W))
+        in_space[known] = to_space(sparse_depth[known])
         uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
-        dense = planar_interpolation(uv, disp_sparse[rows, cols], H, W, image=image,
-                                     max_ratio=self.edge_ratio)
+        dense = planar_interpolation(uv, in_space[rows, cols], H, W, image=image,
+                                     max_ratio=self.edge_ratio, edge_values=sparse_depth[rows, cols])
         miss = ~np.isfinite(dense)
         valid = np.ones((H, W), dtype=bool)
         if miss.any():
-            dense[miss] = nearest_fill(disp_sparse, known)[miss]
+            dense[miss] = nearest_fill(in_space, known)[miss]
             if np.isfinite(self.max_extrapolation) and (~miss).any():
                 import cv2
 
                 dist = cv2.distanceTransform(miss.astype(np.uint8), cv2.DIST_L2, 5)
                 valid = dist <= self.max_extrapolation * np.hypot(H, W)
+        depth = from_space(dense)
         r = int(round(self.guide_radius * np.hypot(H, W)))
         if r > 0 and image is not None:
             grey = image.astype(np.float64).mean(axis=2) / 255.0
-            # filter log-disparity so that the result stays positive
-            dense = np.exp(guided_filter(grey, np.log(dense), r, self.guide_eps))
-        return PriorOutput(values=dense.astype(np.float32), kind="disparity", valid=valid)
+            # filter the log so that the result stays positive
+            depth = np.exp(guided_filter(grey, np.log(np.maximum(depth, 1e-12)), r, self.guide_eps))
+        if self.space == "disparity":
+            return PriorOutput(values=(1.0 / depth).astype(np.float32), kind="disparity", valid=valid)
+        return PriorOutput(values=depth.astype(np.float32), kind="depth", valid=valid)
 
 
 def default_prior() -> Prior:

@@ -52,6 +52,14 @@ def test_plane_is_recovered_at_its_depth():
     assert np.abs(np.abs(np.asarray(pcd.normals)[:, 2]) - 1).max() < 1e-3
 
 
+def test_empty_depth_is_a_no_op():
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    f = TSDFFusion(FusionParams(voxel_size=0.02, depth_max=5, weight_threshold=0.5), "cpu")
+    f.integrate(np.zeros((60, 80), np.float32), None, K, np.hstack([np.eye(3), np.zeros((3, 1))]))
+    f.integrate(np.full((60, 80), 9.0, np.float32), None, K, np.hstack([np.eye(3), np.zeros((3, 1))]))
+    assert len(f.mesh().vertices) == 0
+
+
 def test_box_from_four_views():
     K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
     half, vs = 0.5, 0.02

@@ -19,12 +19,30 @@ def test_planar_prior_is_exact_on_a_plane():
     sparse = np.zeros((H, W))
     idx = rng.choice(H * W, 40, replace=False)
     sparse.ravel()[idx] = gt.ravel()[idx]
-    out = PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), sparse)
+    out = PlanarPrior(space="disparity").predict(np.zeros((H, W, 3), np.uint8), sparse)
     assert out.kind == "disparity" and out.valid.mean() > 0.8
     depth, valid = relative_depth_from_prior(out, sparse)
     inside = np.isfinite(planar_interpolation(np.stack([idx % W + 0.5, idx // W + 0.5], 1), gt.ravel()[idx], H, W))
     assert inside.mean() > 0.7
     np.testing.assert_allclose(depth[inside], gt[inside], rtol=1e-5)
+
+
+@pytest.mark.parametrize("space,field", [
+    ("depth", lambda u, v: 2.0 + 0.01 * u + 0.02 * v),
+    ("log", lambda u, v: np.exp(0.5 + 0.003 * u - 0.002 * v)),
+])
+def test_planar_prior_is_exact_on_its_own_space(space, field):
+    H, W = 40, 50
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    gt = field(u, v)
+    sparse = np.zeros((H, W))
+    sparse[::6, ::7] = gt[::6, ::7]
+    out = PlanarPrior(space=space, max_extrapolation=np.inf).predict(np.zeros((H, W, 3), np.uint8), sparse)
+    assert out.kind == "depth" and out.valid.all()
+    hull = (u >= 0.5) & (u <= 49.5 - 7 + 0.01) & (v <= 36.5 + 0.01)
+    np.testing.assert_allclose(out.values[hull], gt[hull], rtol=1e-5)
+    with pytest.raises(ValueError, match="space"):
+        PlanarPrior(space="inverse")
 
 
 def test_nearest_fill():
