@@ -268,24 +268,16 @@ def relative_depth_from_prior(
 
     A depth prior is returned as it is. A disparity prior is fitted affinely to the
     sparse disparity (1 / S) in disparity space (paper eq. 2 applied there) and
-    inverted there; pixels whose fitted disparity is not positive become invalid.
+    inverted there (:func:`sfm_densify.align.disparity_to_depth`).
 
     Returns
     -------
-    relative_depth : (H, W) float64 (metric-ish for disparity priors), valid : (H, W) bool.
+    relative_depth : (H, W) float64 (metric for disparity priors), valid : (H, W) bool.
     """
-    from .align import global_align
+    from .align import disparity_to_depth
 
     values = prior.values.astype(np.float64)
-    valid = prior.valid.copy()
     if prior.kind == "depth":
-        return values, valid
-    sparse_disp = np.zeros_like(sparse_depth, dtype=np.float64)
-    m = np.isfinite(sparse_depth) & (sparse_depth > 0)
-    sparse_disp[m] = 1.0 / sparse_depth[m]
-    a, b = global_align(values, sparse_disp, weights=weights, valid=valid)
-    fitted = a * values + b
-    valid &= np.isfinite(fitted) & (fitted > 0)
-    depth = np.zeros_like(values)
-    depth[valid] = 1.0 / fitted[valid]
-    return depth, valid
+        return values, prior.valid.copy()
+    depth = disparity_to_depth(values, sparse_depth, weights=weights, valid=prior.valid)
+    return depth, prior.valid & (depth > 0)
