@@ -9,6 +9,10 @@ networks), :mod:`fusion` (Open3D TSDF), :mod:`export` (files on disk);
 
 __version__ = "0.1.0"
 
+# cv2 before pycolmap: in the other order their bundled zlibs clash and a PNG write
+# aborts the process (see sfm_densify.imageio; our own PNG writer is safe either way).
+import cv2  # noqa: E402, F401
+
 from .pipeline import Result, densify  # noqa: E402
 
 __all__ = ["densify", "Result", "__version__"]

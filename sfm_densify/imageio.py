@@ -1,9 +1,13 @@
 """Image reading and PNG encoding.
 
-PNGs are encoded here with Python's own ``zlib`` rather than ``cv2.imwrite``:
-with pycolmap 4.2.1 imported before cv2, ``cv2.imwrite`` of a PNG has been seen
-to abort the process (``free(): invalid pointer`` in zlib). Encoding ourselves
-makes PNG writing independent of import order.
+PNGs are encoded here without any zlib compressor. With pycolmap 4.2.1 imported
+before cv2 (opencv-python-headless 5.1), ``deflateEnd`` resolves to a zlib whose
+allocator does not match the one that set the stream up: ``cv2.imwrite`` of a PNG,
+and Python's own ``zlib.compress`` too, abort the process (``free(): invalid
+pointer``; seen here in a fresh virtual environment). So the PNG's deflate stream
+is written with *stored* (uncompressed) blocks, which needs only the checksums
+(``zlib.crc32`` / ``zlib.adler32``: pure functions, safe in any order). Files are
+about H x W x bytes-per-pixel in size; any PNG reader reads them.
 """
 
 from __future__ import annotations
@@ -39,13 +43,24 @@ def read_rgb(path: Path | str) -> np.ndarray:
     return np.ascontiguousarray(img[..., ::-1])
 
 
-def encode_png(array: np.ndarray, compression: int = 6) -> bytes:
-    """Encode a grey or RGB image as PNG bytes.
+def _stored_deflate(data: bytes) -> bytes:
+    """A zlib stream (RFC 1950) holding ``data`` in stored deflate blocks (RFC 1951)."""
+    out = [b"\x78\x01"]
+    n = len(data)
+    for start in range(0, max(n, 1), 65535):
+        block = data[start:start + 65535]
+        final = 1 if start + 65535 >= n else 0
+        out.append(struct.pack("<BHH", final, len(block), len(block) ^ 0xFFFF) + block)
+    out.append(struct.pack(">I", zlib.adler32(data) & 0xFFFFFFFF))
+    return b"".join(out)
+
+
+def encode_png(array: np.ndarray) -> bytes:
+    """Encode a grey or RGB image as PNG bytes (uncompressed deflate; see module notes).
 
     Parameters
     ----------
     array : (H, W) or (H, W, 3), uint8 or uint16.
-    compression : zlib level 0-9.
     """
     a = np.asarray(array)
     if a.dtype not in (np.uint8, np.uint16):
@@ -59,7 +74,7 @@ def encode_png(array: np.ndarray, compression: int = 6) -> bytes:
     h, w = a.shape[:2]
     bit_depth = 8 if a.dtype == np.uint8 else 16
     raw = a.astype(">u2") if bit_depth == 16 else a
-    rows = raw.reshape(h, w * channels).view(np.uint8).reshape(h, -1)
+    rows = np.ascontiguousarray(raw).reshape(h, w * channels).view(np.uint8).reshape(h, -1)
     # filter type 0 (None) on every scanline
     payload = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
 
@@ -68,4 +83,38 @@ def encode_png(array: np.ndarray, compression: int = 6) -> bytes:
 
     header = struct.pack(">IIBBBBB", w, h, bit_depth, color_type, 0, 0, 0)
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-            + chunk(b"IDAT", zlib.compress(payload, compression)) + chunk(b"IEND", b""))
+            + chunk(b"IDAT", _stored_deflate(payload)) + chunk(b"IEND", b""))
+
+
+def decode_stored_png(data: bytes) -> np.ndarray:
+    """Decode a PNG written by :func:`encode_png` without any zlib decompressor.
+
+    Returns (H, W) or (H, W, 3) uint8 / uint16. Only the subset that
+    :func:`encode_png` writes (stored blocks, filter 0, no interlace) is read.
+    """
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError("not a PNG")
+    pos, idat, header = 8, b"", None
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
+        pos += 12 + length
+        if tag == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif tag == b"IDAT":
+            idat += body
+    w, h, bit_depth, color_type = header[:4]
+    raw, p = [], 2
+    while True:
+        final, n, _ = struct.unpack("<BHH", idat[p:p + 5])
+        if final & 0b110:
+            raise ValueError("compressed deflate block: not written by encode_png")
+        raw.append(idat[p + 5:p + 5 + n])
+        p += 5 + n
+        if final & 1:
+            break
+    channels = 1 if color_type == 0 else 3
+    rows = np.frombuffer(b"".join(raw), np.uint8).reshape(h, -1)[:, 1:]
+    img = rows.copy().view(">u2" if bit_depth == 16 else np.uint8).astype(
+        np.uint16 if bit_depth == 16 else np.uint8)
+    return img.reshape(h, w, channels) if channels == 3 else img.reshape(h, w)

@@ -184,17 +184,40 @@ def test_bad_input_errors_name_the_file(tmp_path):
         sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False, voxelsize=1)
 
 
-def test_png_writing_survives_pycolmap_first(tmp_path):
-    """The pipeline's PNG writing in a process that imported pycolmap before cv2."""
+def test_png_writing_survives_pycolmap_first(plane, tmp_path):
+    """The whole pipeline, PNGs included, in a process that imported pycolmap before cv2.
+
+    In that order cv2.imwrite and zlib.compress abort (seen in a fresh virtual
+    environment); our writer must not.
+    """
+    out = tmp_path / "out"
     code = (
-        "import pycolmap, cv2, numpy as np, sys\n"
-        "from sfm_densify.export import write_depth\n"
-        "d = np.random.default_rng(0).uniform(1, 5, (480, 640)).astype(np.float32)\n"
-        "write_depth(__import__('pathlib').Path(sys.argv[1]), 'a/b.jpg', d, 1e-4)\n"
-        "png = cv2.imread(sys.argv[1] + '/depth/a/b.jpg.png', cv2.IMREAD_UNCHANGED)\n"
-        "assert png.dtype == np.uint16 and np.abs(png * 1e-4 - d).max() <= 1e-4\n"
-        "print('ok')\n"
+        "import sys, pycolmap, cv2, numpy as np\n"
+        "import sfm_densify\n"
+        "from sfm_densify.imageio import decode_stored_png\n"
+        "res = sfm_densify.densify(sys.argv[1], sys.argv[2], sys.argv[3], progress=False)\n"
+        "import json, pathlib\n"
+        "unit = json.loads((pathlib.Path(sys.argv[3]) / 'depth' / 'png_scale.json').read_text())['depth_unit']\n"
+        "for name in res.views:\n"
+        "    d = np.load(res.depth_path(name))\n"
+        "    png = decode_stored_png((pathlib.Path(sys.argv[3]) / 'depth' / (name + '.png')).read_bytes())\n"
+        "    assert png.dtype == np.uint16 and np.abs(png * unit - d).max() <= unit\n"
+        "print('ok', len(res.views))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "ok"
+    r = subprocess.run([sys.executable, "-c", code, str(plane.sparse_dir), str(plane.image_dir), str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["ok", str(len(plane.names))]
+    # and a standard reader (cv2 first, the safe order) reads the same values
+    check = (
+        "import cv2, sys, numpy as np\n"
+        "a = cv2.imread(sys.argv[1], cv2.IMREAD_UNCHANGED)\n"
+        "b = cv2.imread(sys.argv[2], cv2.IMREAD_UNCHANGED)\n"
+        "print(a.dtype, a.shape, b.dtype, int(b.max()))\n"
+    )
+    name = plane.names[0]
+    r = subprocess.run([sys.executable, "-c", check, str(out / "depth" / f"{name}.png"),
+                        str(out / "confidence" / f"{name}.png")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.startswith("uint16 (71, 96) uint8 ")
+    assert 1 <= int(r.stdout.split()[-1]) <= 3  # up to 3 neighbours agree (4 views)
