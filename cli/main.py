@@ -22,15 +22,17 @@ def _setup_logging(verbose: int) -> None:
 def densify_options(f):
     """Options shared by ``run`` and ``example``."""
     opts = [
-        click.option("--prior", default="planar", show_default=True, metavar="NAME|PATH",
+        click.option("--prior", default=None, metavar="NAME|PATH",
                      help="Relative-depth prior: 'planar' (embedded, piecewise-planar completion of the "
                           "sparse depth, no model file) or a Depth Anything V2 / MoGe ONNX file or "
-                          "model name in the cache folder. Env: SFM_DENSIFY_PRIOR_MODEL."),
+                          "model name in the cache folder. Default: $SFM_DENSIFY_PRIOR_MODEL if set, "
+                          "else 'planar'."),
         click.option("--prior-model", "prior_model", default=None, metavar="PATH",
                      help="Same as --prior PATH (an ONNX prior model file)."),
         click.option("--refiner-model", "refiner", default=None, metavar="PATH",
-                     help="LDCM point-map refiner ONNX file or cached model name; default: no refinement "
-                          "(the aligned depth is the result). Env: SFM_DENSIFY_REFINER_MODEL."),
+                     help="LDCM point-map refiner ONNX file or cached model name, or 'none'. Default: "
+                          "$SFM_DENSIFY_REFINER_MODEL if set, else no refinement (the aligned depth "
+                          "is the result)."),
         click.option("--prior-sha256", default=None, metavar="HEX",
                      help="Expected sha256 of the prior model file (checked before loading)."),
         click.option("--refiner-sha256", default=None, metavar="HEX",

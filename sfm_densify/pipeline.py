@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -31,8 +32,10 @@ logger = logging.getLogger(__name__)
 #: Options of :func:`densify` and their defaults. Lengths are in output units
 #: (SfM units, or metres when ``scale`` is given) unless said otherwise.
 DEFAULT_OPTIONS: dict[str, Any] = dict(
-    prior="planar",            # "planar" (embedded, no model file) or an ONNX model path/name
-    refiner=None,              # None (pass-through) or an ONNX model path/name
+    prior=None,                # "planar" (embedded, no model file), an ONNX model path/name, or a
+                               # Prior; None = $SFM_DENSIFY_PRIOR_MODEL if set, else "planar"
+    refiner=None,              # "none" (pass-through), an ONNX model path/name, or a Refiner;
+                               # None = $SFM_DENSIFY_REFINER_MODEL if set, else "none"
     prior_sha256=None,         # expected sha256 of the prior model file
     refiner_sha256=None,       # expected sha256 of the refiner model file
     alignment="poisson",       # "poisson", "global" or "lwlr"
@@ -153,9 +156,16 @@ def _providers(device: str) -> Optional[list[str]]:
     return None
 
 
+def _resolve_spec(spec, env_var: str, builtin: str):
+    """An explicit choice wins; else the environment variable; else the built-in stage."""
+    if spec is None:
+        return os.environ.get(env_var) or builtin
+    return spec
+
+
 def _make_prior(options: dict) -> Prior:
     spec = options["prior"]
-    if spec in (None, "planar"):
+    if spec == "planar":
         return default_prior()
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
@@ -166,7 +176,7 @@ def _make_prior(options: dict) -> Prior:
 
 def _make_refiner(options: dict) -> Refiner:
     spec = options["refiner"]
-    if spec in (None, "none"):
+    if spec == "none":
         return PassThroughRefiner()
     if not isinstance(spec, (str, Path)):
         return spec
@@ -177,10 +187,8 @@ def _make_refiner(options: dict) -> Refiner:
 
 def _run_signature(options: dict, sparse_dir: Path, image_dir: Path) -> dict:
     sig = {k: (str(options[k]) if isinstance(options[k], Path) else options[k]) for k in _DEPTH_OPTIONS}
-    for k, none_name in (("prior", "planar"), ("refiner", "none")):
-        if sig[k] is None:
-            sig[k] = none_name
-        elif not isinstance(sig[k], str):
+    for k in ("prior", "refiner"):
+        if not isinstance(sig[k], (str, type(None))):
             sig[k] = getattr(sig[k], "name", type(sig[k]).__name__)
     sig["sparse_dir"] = str(Path(sparse_dir).resolve())
     sig["image_dir"] = str(Path(image_dir).resolve())
@@ -265,6 +273,8 @@ def densify(sparse_dir: Path | str, image_dir: Path | str, out_dir: Path | str, 
     if unknown:
         raise TypeError(f"unknown densify option(s): {', '.join(sorted(unknown))}")
     opts = {**DEFAULT_OPTIONS, **options}
+    opts["prior"] = _resolve_spec(opts["prior"], "SFM_DENSIFY_PRIOR_MODEL", "planar")
+    opts["refiner"] = _resolve_spec(opts["refiner"], "SFM_DENSIFY_REFINER_MODEL", "none")
     sparse_dir, image_dir, out_dir = Path(sparse_dir), Path(image_dir), Path(out_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder not found")

@@ -221,3 +221,15 @@ def test_png_writing_survives_pycolmap_first(plane, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.startswith("uint16 (71, 96) uint8 ")
     assert 1 <= int(r.stdout.split()[-1]) <= 3  # up to 3 neighbours agree (4 views)
+
+
+def test_model_environment_variables(plane, tmp_path, monkeypatch):
+    monkeypatch.setenv("SFM_DENSIFY_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SFM_DENSIFY_PRIOR_MODEL", "no-such-model")
+    with pytest.raises(Exception, match="no-such-model") as info:
+        sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "a", progress=False)
+    assert str(tmp_path / "cache") in str(info.value)  # says where it looked
+    # an explicit choice wins over the environment
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "b", progress=False,
+                              prior="planar", mesh=False)
+    assert res.report["totals"]["done"] == len(plane.names)
