@@ -207,37 +207,14 @@ def speed_rows(gt, img, prior, label, repeat_fast, repeat_direct, use_pyamg=True
 def pyamg_time(system, repeat):
     try:
         import pyamg
-        import scipy.sparse as sp
     except ImportError:
         return float("nan")
-    from sfm_densify.align import _solve_direct  # noqa: F401  (same assembly as direct)
+    from sfm_densify.align import poisson_matrix  # the same assembly as the direct solve
 
     cx, cy, d, b, vm = (system[k] for k in ("cx", "cy", "d", "b", "valid"))
-    H, W = d.shape
-    idx = -np.ones((H, W), np.int64)
-    nv = int(vm.sum())
-    idx[vm] = np.arange(nv)
-
-    def build():
-        rows, cols, vals = [], [], []
-        diag = np.asarray(d[vm], np.float64).copy()
-        for c, a, bb in ((cx[:, :-1], idx[:, :-1], idx[:, 1:]), (cy[:-1, :], idx[:-1, :], idx[1:, :])):
-            e = (c > 0) & (a >= 0) & (bb >= 0)
-            pa, pb, ce = a[e], bb[e], np.asarray(c[e], np.float64)
-            rows += [pa, pb]
-            cols += [pb, pa]
-            vals += [-ce, -ce]
-            np.add.at(diag, pa, ce)
-            np.add.at(diag, pb, ce)
-        rows.append(np.arange(nv))
-        cols.append(np.arange(nv))
-        vals.append(diag)
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(nv, nv))
 
     def run():
-        A = build()
-        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric")
+        ml = pyamg.smoothed_aggregation_solver(poisson_matrix(cx, cy, d, vm), symmetry="symmetric")
         return ml.solve(b[vm], tol=1e-6, accel="cg", maxiter=200)  # (pyamg's default norm)
 
     return median_time(run, repeat)[0]

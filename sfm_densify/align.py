@@ -1113,8 +1113,14 @@ def solve_poisson_system(
     return r_p, info
 
 
-def _solve_direct(cx, cy, d, b, vm) -> np.ndarray:
-    """scipy spsolve of the same system over the valid pixels (the reference)."""
+def poisson_matrix(cx, cy, d, vm) -> sp.csr_matrix:
+    """The system matrix over the valid pixels (raster order), in CSR.
+
+    Parameters
+    ----------
+    cx : (H, W) edge weights to the right neighbour; cy : (H, W) to the one below;
+    d : (H, W) diagonal (anchor and eps) terms; vm : (H, W) bool valid pixels.
+    """
     cx, cy, d = (np.asarray(a, dtype=np.float64) for a in (cx, cy, d))
     H, W = d.shape
     idx = -np.ones((H, W), dtype=np.int64)
@@ -1136,10 +1142,15 @@ def _solve_direct(cx, cy, d, b, vm) -> np.ndarray:
     rows.append(np.arange(nv))
     cols.append(np.arange(nv))
     vals.append(diag)
-    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(nv, nv))
-    r = np.zeros((H, W))
-    r[vm] = spla.spsolve(A, b[vm])
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(nv, nv))
+
+
+def _solve_direct(cx, cy, d, b, vm) -> np.ndarray:
+    """scipy spsolve of the same system over the valid pixels (the reference)."""
+    A = poisson_matrix(cx, cy, d, vm).tocsc()
+    r = np.zeros(d.shape)
+    r[vm] = spla.spsolve(A, np.asarray(b)[vm])
     return r
 
 
