@@ -379,35 +379,17 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 @nb.njit(**_JIT)
 def _rb_sweep(X, B, CX, CY, INVD, color):
     """Gauss-Seidel relaxation of the pixels with (i + j) % 2 == color."""
-    h = X.shape[0] - 2
     w = X.shape[1] - 2
-    for i in range(1, h + 1):
-        j0 = 1 if ((i + 1) & 1) == color else 2
-        x0 = X[i]
-        xm = X[i - 1]
-        xp = X[i + 1]
-        b = B[i]
-        cx = CX[i]
-        cy = CY[i]
-        cym = CY[i - 1]
-        iv = INVD[i]
-        for t in range((w - j0) // 2 + 1):
-            j = j0 + 2 * t
-            x0[j] = (b[j] + cx[j - 1] * x0[j - 1] + cx[j] * x0[j + 1]
-                     + cym[j] * xm[j] + cy[j] * xp[j]) * iv[j]
+    for i in range(1, X.shape[0] - 1):
+        _row_relax(X, B, CX, CY, INVD, i, w, color)
 
 
 @nb.njit(**_JIT)
 def _rb_first(X, B, INVD, color):
     """First half-sweep from a zero guess (only the diagonal term survives)."""
-    h = X.shape[0] - 2
     w = X.shape[1] - 2
-    for i in range(1, h + 1):
-        x0 = X[i]
-        b = B[i]
-        iv = INVD[i]
-        for j in range(1, w + 1):
-            x0[j] = b[j] * iv[j] if ((i + j) & 1) == color else 0.0
+    for i in range(1, X.shape[0] - 1):
+        _row_first(X, B, INVD, i, w, color)
 
 
 @nb.njit(**_JIT)
