@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -179,8 +180,12 @@ def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
     tmp = Path(tempfile.mkdtemp(prefix=".sparse.", dir=out_dir))
     rec.write_binary(str(tmp))
     final = out_dir / "sparse"
+    # move the old model aside before the new one takes its name, so that one of the
+    # two is always complete on disk
+    old = None
     if final.exists():
-        for f in final.iterdir():
-            f.unlink()
-        final.rmdir()
+        old = Path(tempfile.mkdtemp(prefix=".sparse-old.", dir=out_dir))
+        os.replace(final, old / "sparse")
     os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old)
