@@ -10,6 +10,7 @@ import click
 
 from cli.export_onnx import export_onnx
 from sfm_densify import __version__
+from sfm_densify.pipeline import DEFAULT_OPTIONS as _D
 
 logger = logging.getLogger("sfm_densify")
 
@@ -37,12 +38,12 @@ def densify_options(f):
                      help="Expected sha256 of the prior model file (checked before loading)."),
         click.option("--refiner-sha256", default=None, metavar="HEX",
                      help="Expected sha256 of the refiner model file (checked before loading)."),
-        click.option("--alignment", type=click.Choice(["poisson", "global", "lwlr"]), default="poisson",
+        click.option("--alignment", type=click.Choice(["poisson", "global", "lwlr"]), default=_D["alignment"],
                      show_default=True,
                      help="How the prior is fitted to the SfM depth: Poisson gradient-domain alignment "
                           "(LDCM eqs. 1-4), a global scale and shift (eq. 2), or local weighted linear "
                           "regression."),
-        click.option("--lam", type=float, default=1.0, show_default=True,
+        click.option("--lam", type=float, default=_D["lam"], show_default=True,
                      help="Poisson data-term weight per SfM point (unitless; relative to one pixel's "
                           "gradient term)."),
         click.option("--scale", type=float, default=None, metavar="M_PER_UNIT",
@@ -54,30 +55,30 @@ def densify_options(f):
         click.option("--depth-max", type=float, default=None,
                      help="Depths beyond this are not fused, output units. Default: 1.5 x the 98th "
                           "percentile of SfM depths."),
-        click.option("--weight-threshold", type=float, default=1.0, show_default=True,
+        click.option("--weight-threshold", type=float, default=_D["weight_threshold"], show_default=True,
                      help="TSDF extraction threshold: a surface is kept where its accumulated weight "
                           "(the number of views that saw it) is strictly above this; 1 keeps surfaces "
                           "seen by 2 or more views."),
-        click.option("--consistency-views", type=int, default=4, show_default=True,
+        click.option("--consistency-views", type=int, default=_D["consistency_views"], show_default=True,
                      help="Each view's depth is checked against this many neighbouring views (those "
                           "sharing the most SfM points); 0 turns the check off."),
-        click.option("--min-support", type=int, default=0, show_default=True,
+        click.option("--min-support", type=int, default=_D["min_support"], show_default=True,
                      help="Only pixels whose depth this many neighbours agree with are fused "
                           "(0 = fuse every pixel). Per-pixel counts go to OUT/confidence/."),
-        click.option("--consistency-tol", type=float, default=0.02, show_default=True,
+        click.option("--consistency-tol", type=float, default=_D["consistency_tol"], show_default=True,
                      help="Relative depth difference (fraction, 0.02 = 2%) under which a neighbour "
                           "agrees with a pixel."),
-        click.option("--max-image-size", type=int, default=-1, show_default=True,
+        click.option("--max-image-size", type=int, default=_D["max_image_size"], show_default=True,
                      help="Longest side of the undistorted views in pixels (-1 = native resolution)."),
-        click.option("--min-points", type=int, default=3, show_default=True,
+        click.option("--min-points", type=int, default=_D["min_points"], show_default=True,
                      help="Views with fewer SfM points (count) are skipped and reported."),
-        click.option("--holdout-fraction", type=float, default=0.0, show_default=True,
+        click.option("--holdout-fraction", type=float, default=_D["holdout_fraction"], show_default=True,
                      help="Share of SfM tracks (0-1) withheld from the input and scored: REL and delta1 "
                           "at the pixels that observed them go to report.json."),
-        click.option("--holdout-seed", type=int, default=0, show_default=True, help="Seed of the holdout split."),
+        click.option("--holdout-seed", type=int, default=_D["holdout_seed"], show_default=True, help="Seed of the holdout split."),
         click.option("--max-views", type=int, default=None,
                      help="Process only the first N views, by image name."),
-        click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+        click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=_D["device"],
                      show_default=True, help="Device for TSDF fusion and ONNX models (auto: CUDA if available)."),
         click.option("--no-mesh", is_flag=True, help="Do not write OUT/mesh.ply."),
         click.option("--overwrite", is_flag=True,

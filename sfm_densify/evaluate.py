@@ -29,7 +29,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from .metrics import depth_metrics, umeyama_sim3
+from .metrics import depth_metrics, fscores, umeyama_sim3
 
 logger = logging.getLogger(__name__)
 
@@ -224,19 +224,11 @@ def linear_interpolation(uv: np.ndarray, z: np.ndarray, height: int, width: int)
     -------
     (H, W) float32, evaluated at pixel centres inside the points' convex hull, 0 outside.
     """
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import QhullError
+    from .priors import planar_interpolation
 
-    out = np.zeros((height, width), np.float32)
-    if len(z) < 3:
-        return out
-    cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    try:
-        f = LinearNDInterpolator(np.asarray(uv, np.float64), np.asarray(z, np.float64), fill_value=np.nan)
-    except QhullError:  # collinear points
-        return out
-    vals = f(cols, rows)
+    vals = planar_interpolation(np.asarray(uv, np.float64), np.asarray(z, np.float64), height, width)
     ok = np.isfinite(vals) & (vals > 0)
+    out = np.zeros((height, width), np.float32)
     out[ok] = vals[ok]
     return out
 
@@ -391,10 +383,9 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
                           fractions: Iterable[float] = THRESHOLDS) -> dict:
     """Precision / recall / F at each fraction of the GT diagonal.
 
-    Same definitions as :func:`sfm_densify.metrics.fscore` (a point is correct when its
-    distance to the other set is below the threshold), computed with one pair of
-    nearest-neighbour queries for all thresholds and a KD-tree of the GT samples that
-    is built once per :class:`GroundTruth`.
+    :func:`sfm_densify.metrics.fscores` (a point is correct when its distance to the
+    other set is below the threshold) with the KD-tree of the GT samples that is built
+    once per :class:`GroundTruth`.
 
     Parameters
     ----------
@@ -404,22 +395,14 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
     -------
     dict ``{"n_points": N, "1%": {"threshold_m", "precision", "recall", "fscore"}, ...}``.
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points_gt, np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
+    fractions = list(fractions)
+    scores = fscores(pts, gt.points, [f * gt.diagonal for f in fractions], gt_tree=gt.tree())
     out = {"n_points": int(len(pts))}
-    if len(pts):
-        d_pred = gt.tree().query(pts, workers=-1)[0]
-        d_gt = cKDTree(pts).query(gt.points, workers=-1)[0]
-    for f in fractions:
-        thr = f * gt.diagonal
-        if len(pts) == 0:
-            p = r = 0.0
-        else:
-            p, r = float(np.mean(d_pred < thr)), float(np.mean(d_gt < thr))
-        fs = 0.0 if p + r == 0 else 2 * p * r / (p + r)
-        out[f"{100 * f:g}%"] = dict(threshold_m=thr, precision=p, recall=r, fscore=fs)
+    for f, sc in zip(fractions, scores):
+        out[f"{100 * f:g}%"] = dict(threshold_m=sc.threshold, precision=sc.precision,
+                                    recall=sc.recall, fscore=sc.fscore)
     return out
 
 

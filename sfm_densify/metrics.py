@@ -89,22 +89,35 @@ class FScore:
     fscore: float
 
 
-def fscore(pred_points: np.ndarray, gt_points: np.ndarray, threshold: float) -> FScore:
+def fscores(pred_points: np.ndarray, gt_points: np.ndarray, thresholds, *,
+            gt_tree: "cKDTree | None" = None) -> list[FScore]:
     """Precision, recall and F-score of a reconstructed point set (Knapitsch et al. 2017).
 
     Parameters
     ----------
     pred_points : (N, 3) reconstructed points, same frame and units as ``gt_points``.
     gt_points : (M, 3) dense samples of the ground-truth surface.
-    threshold : distance (same units) under which a point counts as correct.
+    thresholds : distances (same units) under which a point counts as correct.
+    gt_tree : a cKDTree of ``gt_points`` to reuse across calls (built if None).
+
+    Returns
+    -------
+    one :class:`FScore` per threshold, from one pair of nearest-neighbour queries.
     """
     pred_points = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
     gt_points = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
     if len(pred_points) == 0 or len(gt_points) == 0:
-        return FScore(threshold, 0.0, 0.0, 0.0)
-    d_pred = cKDTree(gt_points).query(pred_points, workers=-1)[0]
+        return [FScore(float(t), 0.0, 0.0, 0.0) for t in thresholds]
+    tree = cKDTree(gt_points) if gt_tree is None else gt_tree
+    d_pred = tree.query(pred_points, workers=-1)[0]
     d_gt = cKDTree(pred_points).query(gt_points, workers=-1)[0]
-    p = float(np.mean(d_pred < threshold))
-    r = float(np.mean(d_gt < threshold))
-    f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
-    return FScore(threshold, p, r, f)
+    out = []
+    for t in thresholds:
+        p, r = float(np.mean(d_pred < t)), float(np.mean(d_gt < t))
+        out.append(FScore(float(t), p, r, 0.0 if p + r == 0 else 2 * p * r / (p + r)))
+    return out
+
+
+def fscore(pred_points: np.ndarray, gt_points: np.ndarray, threshold: float) -> FScore:
+    """:func:`fscores` at one threshold."""
+    return fscores(pred_points, gt_points, [threshold])[0]

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import export
 from .align import global_align, poisson_align
+from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
 from .refine import PassThroughRefiner, Refiner
 from .scene import SceneError, View, iter_views, load_view_image, read_reconstruction, scene_depth_statistics
@@ -238,15 +239,12 @@ def _heldout_metrics(rec, view: View, depth: np.ndarray, held: set[int], scale: 
     ok = (col >= 0) & (col < view.width) & (row >= 0) & (row < view.height)
     pred = np.zeros(len(z))
     pred[ok] = depth[row[ok], col[ok]]
-    gt = z * scale
-    has = pred > 0
-    if not has.any():
+    m = depth_metrics(pred, z * scale)
+    if m["n"] == 0:
         return {"n": int(len(z)), "n_predicted": 0}
-    rel = np.abs(pred[has] - gt[has]) / gt[has]
-    ratio = np.maximum(pred[has] / gt[has], gt[has] / pred[has])
-    return {"n": int(len(z)), "n_predicted": int(has.sum()), "rel_sum": float(rel.sum()),
-            "delta1_count": int((ratio < 1.25).sum()), "rel": float(rel.mean()),
-            "delta1": float((ratio < 1.25).mean())}
+    # sums as well as means, so that totals weigh every observation alike
+    return {"n": int(len(z)), "n_predicted": m["n"], "rel_sum": m["rel"] * m["n"],
+            "delta1_count": int(round(m["delta1"] * m["n"])), "rel": m["rel"], "delta1": m["delta1"]}
 
 
 def densify(sparse_dir: Path | str, image_dir: Path | str, out_dir: Path | str, *,
