@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sfm_densify.align import poisson_align, poisson_system, solve_poisson_system  # noqa: E402
-from sfm_densify.patterns import keypoints, lidar_lines  # noqa: E402
+from sfm_densify.demo.patterns import keypoints, lidar_lines  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "rgbd"
 
@@ -211,7 +211,7 @@ def pyamg_time(system, repeat):
         return float("nan")
     from sfm_densify.align import poisson_matrix  # the same assembly as the direct solve
 
-    cx, cy, d, b, vm = (system[k] for k in ("cx", "cy", "d", "b", "valid"))
+    cx, cy, d, b, vm = system.cx, system.cy, system.d, system.b, system.valid
 
     def run():
         ml = pyamg.smoothed_aggregation_solver(poisson_matrix(cx, cy, d, vm), symmetry="symmetric")
@@ -248,13 +248,13 @@ def main():
 
     exactness_table(gt, img, prior, args.quick)
 
-    print(f"\n== Speed per view (wall time; spsolve on the same assembled system, same run) ==")
+    print("\n== Speed per view (wall time; spsolve on the same assembled system, same run) ==")
     print(f"load average: {uptime()}")
     rep = 5 if args.quick else 21
     rows = speed_rows(gt, img, prior, "480x640", rep, 1 if args.quick else 3)
     print_speed(rows)
 
-    print(f"\n== Growth: 960x1280 (ground truth and prior upsampled x2) ==")
+    print("\n== Growth: 960x1280 (ground truth and prior upsampled x2) ==")
     import cv2
 
     gt2 = cv2.resize(gt, (gt.shape[1] * 2, gt.shape[0] * 2), interpolation=cv2.INTER_NEAREST)

@@ -13,7 +13,7 @@ REL (mean |D - D*| / D* over valid ground truth) of the coarse depth for
 
 on the real RGB-D frames of ../shared/data/rgbd (the four LDCM samples, no
 intrinsics; the five Redwood frames, fx = fy = 525) and on views rendered from the
-procedural scene of :mod:`sfm_densify.example`, for the paper's sparse patterns:
+procedural scene of :mod:`sfm_densify.demo.example`, for the paper's sparse patterns:
 random 100 / 500 / 1% / 5% points with 1% multiplicative noise, SIFT and ORB
 keypoints, LiDAR-like scans of 64 / 32 / 16 / 8 beams (image rows where a frame has
 no intrinsics).
@@ -54,7 +54,7 @@ from sfm_densify.align import (  # noqa: E402
     poisson_align,
 )
 from sfm_densify.metrics import depth_metrics  # noqa: E402
-from sfm_densify.patterns import PAPER_PATTERNS, make_pattern  # noqa: E402
+from sfm_densify.demo.patterns import PAPER_PATTERNS, make_pattern  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "rgbd"
 METHODS = ("global", "lwlr", "poisson", "no-global", "poisson+disk")
@@ -83,18 +83,15 @@ def load_rgbd(data: Path) -> list[dict]:
 
 def generated_views(n: int) -> list[dict]:
     """Views of the embedded procedural scene (Open3D ray casting), 640x480."""
-    try:
-        from sfm_densify import example
-    except Exception as e:  # pragma: no cover - module missing or broken
-        print(f"[skip] generated scenes: sfm_densify.example unavailable ({e})")
-        return []
+    from sfm_densify.demo import example, scenes
+
     views = []
-    K = example.intrinsics("default")
-    p = example.PRESETS["default"]
+    K = example.intrinsics("standard")
+    p = example.SCENES["standard"]
     for seed in range(n):
-        mesh = example.procedural_scene(seed)
-        renderer = example.Renderer(mesh)
-        pose = example.camera_poses("default", seed=seed)[(5 * seed) % p.n_views]
+        mesh = scenes.procedural_scene(seed)
+        renderer = scenes.Renderer(mesh)
+        pose = example.camera_poses("standard", seed=seed)[(5 * seed) % p.n_views]
         rgb, depth = renderer.render(K, pose, p.width, p.height, supersample=1)
         views.append(dict(group="generated", name=f"scene{seed}", gt=depth.astype(np.float64),
                           image=rgb, K=K))

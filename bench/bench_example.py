@@ -2,24 +2,23 @@
 
 Usage::
 
-    python bench/bench_example.py [OUT_DIR] [--preset default|tiny] [--seed 0]
-                                  [--weight-threshold 2] [--sweep 1,2,3,4,6]
+    python bench/bench_example.py [OUT_DIR] [--scene standard|tiny] [--seed 0]
+                                  [--preset default|fast] [--sweep 0.5,1,2,3]
 
 Builds (or reuses) the example in ``OUT_DIR/scene`` (default ``./runs/example``),
 densifies it into ``OUT_DIR/dense`` (resumed if already there) and prints
 
 1. the table: rows = default pipeline, linear interpolation of the sparse depth
-   (fused by the pipeline's own fusion: a copy of the run with its depth maps swapped,
-   resumed), SfM points; columns = mean per-view REL, delta1, coverage, precision /
+   (fused by the pipeline's own fusion stage with the run's settings), SfM points; columns = mean per-view REL, delta1, coverage, precision /
    recall / F at 1% and 2% of the GT diagonal; then REL / delta1 on the pixels both
    dense methods predict, and recall by surface (floor, walls, objects);
-2. a sweep of the TSDF extraction weight threshold (densify's ``weight_threshold``,
-   Open3D keeps weight > threshold) for the pipeline's depth maps, the same without
-   the multi-view consistency filter, the baseline, and ground-truth depth (the
-   fusion's ceiling), all through the pipeline's fusion.
+2. a sweep of the TSDF extraction weight threshold (``weight_threshold``, Open3D keeps
+   weight > threshold) for the pipeline's depth maps, the same with the multi-view
+   consistency filter on (``min_support=1``), the baseline, and ground-truth depth (the
+   fusion's ceiling), all through the pipeline's fusion stage.
 
 Everything is also written to ``OUT_DIR/bench.json``. See
-:mod:`sfm_densify.evaluate` for the protocol.
+:mod:`sfm_densify.demo.evaluate` for the protocol.
 """
 
 from __future__ import annotations
@@ -35,9 +34,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sfm_densify.evaluate import (Evaluator, depth_scores, format_table, load_output_depths,  # noqa: E402
-                                  load_points, recall_by_part)
-from sfm_densify.example import build_example  # noqa: E402
+from sfm_densify.demo.evaluate import (Evaluator, depth_scores, format_table, load_output_depths,  # noqa: E402
+                                       load_points, recall_by_part)
+from sfm_densify.demo.example import build_example  # noqa: E402
 
 logger = logging.getLogger("bench_example")
 
@@ -58,10 +57,11 @@ def _sweep_table(sweep: dict[str, dict[float, dict]]) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("out_dir", nargs="?", default="runs/example", type=Path)
-    ap.add_argument("--preset", default="default", choices=("default", "tiny"))
+    ap.add_argument("--scene", default="standard", choices=("standard", "tiny"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default="default", help="pipeline preset (sfm_densify.config.PRESETS)")
     ap.add_argument("--weight-threshold", type=float, default=None,
-                    help="TSDF extraction weight for the main table (default: densify's default)")
+                    help="TSDF extraction weight for the main table (default: the preset's)")
     ap.add_argument("--sweep", default="0.5,1,2,3",
                     help="comma-separated extraction weight thresholds to sweep ('' = none); Open3D "
                          "keeps weight > threshold, so 0.5 = seen by >= 1 view, 1 = >= 2, 2 = >= 3")
@@ -73,11 +73,10 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s: %(message)s")
 
     import sfm_densify
-    import sfm_densify.pipeline
 
     timings = {}
     t0 = time.perf_counter()
-    scene = build_example(args.out_dir / "scene", preset=args.preset, seed=args.seed,
+    scene = build_example(args.out_dir / "scene", scene=args.scene, seed=args.seed,
                           overwrite=args.rebuild_example)
     timings["example_s"] = time.perf_counter() - t0
     opts = {}
@@ -86,18 +85,18 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     dense = args.out_dir / "dense"
     try:
-        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense,
+        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense, preset=args.preset,
                                      overwrite=args.overwrite or args.rebuild_example,
                                      progress=args.verbose, **opts)
-    except sfm_densify.pipeline.DensifyError as exc:
-        if "previous run" not in str(exc):
+    except sfm_densify.DensifyError as exc:
+        if "previous run" not in str(exc) and "unreadable" not in str(exc):
             raise
         # the bench owns OUT_DIR/dense: a run with other options (or an older version) is redone
         logger.warning("%s; redoing it", exc)
-        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense, overwrite=True,
-                                     progress=args.verbose, **opts)
+        result = sfm_densify.densify(scene.sparse_dir, scene.image_dir, dense, preset=args.preset,
+                                     overwrite=True, progress=args.verbose, **opts)
     timings["densify_s"] = time.perf_counter() - t0
-    wt = float(result.report.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0))
+    wt = float(result.report["fusion"]["params"]["weight_threshold"])
 
     t0 = time.perf_counter()
     ev = Evaluator(scene)
@@ -109,7 +108,7 @@ def main(argv=None) -> int:
 
     def fuse(depths, tag, wts, **o):
         """Scores of ``depths`` fused by the pipeline's own fusion at each threshold."""
-        return ev.pipeline_fusion_scores(depths, result.out_dir, work / tag, wts, **o)
+        return ev.fused_scores(depths, result.out_dir, work / tag, wts, **o)
 
     lin_d = depth_scores(lin_depth, scene, ev.sim3)
     rows = {
@@ -118,10 +117,12 @@ def main(argv=None) -> int:
                                      **fuse(lin_depth, "linear", [wt])[wt]),
         "SfM points": ev.sfm_row(),
     }
+    rh = scene.room_half
     parts = {
-        "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt),
-        "linear interpolation": recall_by_part(ev.sim3.apply(load_points(work / "linear" / "fused.ply")), ev.gt),
-        "SfM points": recall_by_part(ev.sfm_points(), ev.gt),
+        "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt, rh),
+        "linear interpolation": recall_by_part(ev.sim3.apply(load_points(work / "linear" / "fused.ply")), ev.gt,
+                                               rh),
+        "SfM points": recall_by_part(ev.sfm_points(), ev.gt, rh),
     }
     # depth on the pixels that both the pipeline and the interpolation predict
     common = {n: (d > 0) for n, d in lin_depth.items()}
@@ -132,16 +133,13 @@ def main(argv=None) -> int:
     sweep = {}
     if sweep_wts:
         sweep["pipeline"] = fuse(pipe_depth, "pipeline", sweep_wts)
-        try:
-            sweep["pipe,nocons"] = fuse(pipe_depth, "pipeline_nocons", sweep_wts, min_support=0)
-        except TypeError as exc:  # a pipeline without the consistency filter
-            logger.warning("no consistency-free sweep: %s", exc)
+        sweep["pipe,cons"] = fuse(pipe_depth, "pipeline_cons", sweep_wts, min_support=1)
         sweep["linear"] = fuse(lin_depth, "linear", sweep_wts)
         # the fusion's ceiling: ground-truth depth maps through the same fusion
         sweep["GT depth"] = fuse(ev.gt_depths_sfm_units(), "gt_depth", sweep_wts)
     timings["evaluate_s"] = time.perf_counter() - t0
 
-    print(f"example: {scene.root} (preset {args.preset}, seed {args.seed}); SfM: "
+    print(f"example: {scene.root} (scene {args.scene}, seed {args.seed}, pipeline preset {args.preset}); SfM: "
           f"{scene.stats.get('registered')}/{scene.stats.get('images')} images, "
           f"{scene.stats.get('points3D')} points, reprojection error "
           f"{scene.stats.get('mean_reprojection_error', float('nan')):.3f} px")
@@ -150,7 +148,7 @@ def main(argv=None) -> int:
     print(f"GT: {hdr['gt_points']} visible surface samples, diagonal {hdr['gt_diagonal_m']:.3f} m; "
           f"thresholds 1% = {hdr['thresholds_m']['1%']:.4f} m, 2% = {hdr['thresholds_m']['2%']:.4f} m")
     print(f"TSDF extraction weight threshold: {wt:g}; voxel "
-          f"{result.report.get('totals', {}).get('fusion', {}).get('voxel_size', float('nan')):.4f} SfM units\n")
+          f"{result.report['fusion']['params']['voxel_size']:.4f} SfM units\n")
     print(format_table(rows))
     print("\ndepth on the pixels both predict (inside the sparse points' convex hull):")
     for k, d in common_scores.items():
@@ -160,8 +158,8 @@ def main(argv=None) -> int:
         print(f"  {k:<22} " + "  ".join(f"{n} {v:.3f}" for n, v in d.items()))
     if sweep:
         print("\nTSDF extraction weight threshold sweep, every row fused by the pipeline's own fusion "
-              "(consistency filter + TSDF)\n'pipe,nocons' = the pipeline's depth with min_support=0 (no "
-              "consistency filter); 'GT depth' = ground-truth depth maps (the fusion's ceiling):")
+              "(consistency filter + TSDF)\n'pipe,cons' = the pipeline's depth with min_support=1 (the "
+              "consistency filter on); 'GT depth' = ground-truth depth maps (the fusion's ceiling):")
         print(_sweep_table(sweep))
     print("\ntimings: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
 
@@ -172,7 +170,7 @@ def main(argv=None) -> int:
                depth_common_pixels={k: {"rel": d["rel"], "delta1": d["delta1"]}
                                     for k, d in common_scores.items()},
                sweep={m: {str(k): v for k, v in s.items()} for m, s in sweep.items()},
-               timings=timings, densify_totals=result.report.get("totals", {}))
+               timings=timings, densify_report={k: result.report.get(k) for k in ("depth", "fusion")})
     (args.out_dir / "bench.json").write_text(json.dumps(out, indent=1))
     return 0
 

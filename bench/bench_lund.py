@@ -36,23 +36,23 @@ def main() -> int:
                                   overwrite=True, holdout_fraction=args.holdout, alignment=alignment,
                                   max_image_size=args.max_image_size)
         wall = time.perf_counter() - t0
-        tot = res.report["totals"]
-        rows.append((label, tot, wall))
-    print(f"\nlund: {tot['done']} of {tot['views']} views, {args.holdout:.0%} of tracks withheld")
+        rows.append((label, res.report, wall))
+    dep = rows[0][1]["depth"]
+    print(f"\nlund: {dep['done']} of {dep['views']} views, {args.holdout:.0%} of tracks withheld")
     print(f"{'pipeline':36s} {'REL':>8s} {'delta1':>8s} {'scored obs':>10s} {'wall s':>8s}")
-    for label, tot, wall in rows:
-        h = tot.get("heldout", {})
+    for label, rep, wall in rows:
+        h = rep["depth"].get("heldout", {})
         print(f"{label:36s} {h.get('rel', float('nan')):8.4f} {h.get('delta1', float('nan')):8.4f} "
               f"{h.get('predicted', 0):10d} {wall:8.1f}")
-    tot = rows[0][1]
-    n = max(tot["done"] - tot["resumed"], 1)
+    rep = rows[0][1]
+    n = max(rep["depth"]["done"] - rep["depth"]["resumed"], 1)
     print("\nper-stage time, default pipeline (s per view, mean):")
-    for k, v in tot["timings_s"].items():
+    for k, v in rep["depth"]["timings_s"].items():
         print(f"  {k:10s} {v / n:8.3f}")
-    for k, v in tot["timings_s_fusion"].items():
+    for k, v in rep["fusion"]["timings_s"].items():
         print(f"  fusion {k:20s} {v:8.2f} s total")
-    print(f"  fused points {tot['fused_points']}, mesh triangles {tot['mesh_triangles']}")
-    print(json.dumps({"default": rows[0][1].get("heldout"), "global": rows[1][1].get("heldout")}))
+    print(f"  fused points {rep['fusion']['fused_points']}, mesh triangles {rep['fusion']['mesh_triangles']}")
+    print(json.dumps({"default": rows[0][1]["depth"].get("heldout"), "global": rows[1][1]["depth"].get("heldout")}))
     return 0
 
 

@@ -1,1 +1,1 @@
-"""The sfm-densify command line (click)."""
+"""The sfm-densify command line (click), installed as the ``sfm_densify_cli`` package."""

@@ -45,7 +45,7 @@ def export_onnx(checkpoint, out, config, height, width, opset, random_weights, s
     The ONNX file takes image (1,3,H,W) RGB in [0,1], sparse_depth (1,1,H,W) (0 = missing),
     sparse_mask (1,1,H,W), coarse_depth (1,1,H,W) (0 = none) and depth_scale (1,) (median of
     the sparse depth), and returns points (1,H,W,3) in the camera frame, in the sparse
-    depth's units; see docs/models.md. Use it with `sfm-densify run --refiner-model OUT.onnx`.
+    depth's units; see docs/models.md. Use it with `sfm-densify run --refiner OUT.onnx`.
     Needs PyTorch (pip install torch==2.13.0) and onnx.
     """
     logging.basicConfig(level=logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG,

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Install the test extras (and libusb for open3d) and run the whole test suite.
+# Install the package with its test extras into a virtual environment (the active one, or
+# ./.venv) and run the whole test suite. Arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/system-deps.sh
-python3 -m pip install -q -e ".[test]"
-python3 -m pytest -q "$@"
+. scripts/venv.sh
+"$PY" -m pip install -q -e ".[test]"
+"$PY" -m pytest -q "$@"

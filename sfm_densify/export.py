@@ -1,24 +1,8 @@
 """Writing outputs. Every file is written to a temporary name in its folder and then
 renamed into place, so an interrupted run never leaves a half-written output.
 
-Layout of an output folder ``OUT``:
-
-* ``OUT/fused.ply``: dense points with colours and normals.
-* ``OUT/mesh.ply``: triangle mesh with vertex colours.
-* ``OUT/depth/<image name>.npy``: float32 (H, W) depth (camera z), 0 = no value,
-  at the undistorted view's resolution. ``<image name>`` is the COLMAP image name
-  with its extension and sub-folders, e.g. ``depth/left/0001.jpg.npy``.
-* ``OUT/depth/<image name>.png``: the same depth as a 16-bit PNG;
-  depth = value * ``depth_unit`` from ``OUT/depth/png_scale.json`` (0 = no value).
-* ``OUT/confidence/<image name>.png``: uint8, how many neighbouring views agree
-  with each pixel's depth (multi-view consistency); fusion uses pixels with at
-  least ``min_support``.
-* ``OUT/sparse/``: COLMAP binary model of the output views (PINHOLE undistorted
-  cameras, poses; no points), and ``OUT/cameras.json`` with K, cam_from_world,
-  width and height per image.
-* ``OUT/report.json``: per-view statistics and totals; ``OUT/run.json``: the options.
-
-Units: SfM units, or metres when the run was given a scale (``units`` in run.json).
+The layout of an output folder is documented in :mod:`sfm_densify.workspace` and
+the README ("Outputs"). Units: SfM units, or metres when the run was given a scale.
 """
 
 from __future__ import annotations
@@ -33,6 +17,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from .geometry import scale_pose
 from .imageio import encode_png  # noqa: F401  (re-exported for writers of PNGs)
 
 PNG_SCALE_FILE = "png_scale.json"
@@ -148,8 +133,29 @@ def write_mesh(path: Path | str, mesh) -> None:
         colors=np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
 
 
+def camera_records(views: list, scale: float = 1.0) -> dict:
+    """The ``OUT/cameras.json`` content of the output views, in order.
+
+    Parameters
+    ----------
+    views : list of :class:`sfm_densify.scene.View` (poses in SfM units).
+    scale : output units per SfM unit; translations are multiplied by it.
+
+    Returns
+    -------
+    image name -> ``{"image_id", "width", "height", "K" (3x3, pixels, undistorted),
+    "cam_from_world" (3x4, output units), "camera" (the original camera: model, width,
+    height, params)}``.
+    """
+    return {view.name: {"image_id": view.image_id, "width": view.width, "height": view.height,
+                        "K": view.K.tolist(), "cam_from_world": scale_pose(view.cam_from_world, scale).tolist(),
+                        "camera": view.source_camera_record()}
+            for view in views}
+
+
 def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
-    """Write the output views' undistorted cameras and poses.
+    """Write the output views' undistorted cameras and poses: ``OUT/cameras.json`` and the
+    COLMAP binary model ``OUT/sparse/`` (PINHOLE cameras, poses, no points).
 
     Parameters
     ----------
@@ -159,12 +165,11 @@ def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
     import pycolmap
 
     out_dir = Path(out_dir)
-    entries = {}
+    entries = camera_records(views, scale)
     rec = pycolmap.Reconstruction()
     cam_ids: dict[tuple, int] = {}
     for view in views:
-        T = view.cam_from_world.copy()
-        T[:, 3] *= scale
+        T = np.asarray(entries[view.name]["cam_from_world"])
         key = (view.width, view.height, *np.round(view.K[[0, 1, 0, 1], [0, 1, 2, 2]], 9))
         if key not in cam_ids:
             cam = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height,
@@ -174,8 +179,6 @@ def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
             cam_ids[key] = cam.camera_id
         im = pycolmap.Image(name=view.name, camera_id=cam_ids[key], image_id=view.image_id)
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:, :3]), T[:, 3]))
-        entries[view.name] = {"image_id": view.image_id, "width": view.width, "height": view.height,
-                              "K": view.K.tolist(), "cam_from_world": T.tolist()}
     write_json(out_dir / "cameras.json", entries)
     tmp = Path(tempfile.mkdtemp(prefix=".sparse.", dir=out_dir))
     rec.write_binary(str(tmp))

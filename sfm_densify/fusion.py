@@ -14,10 +14,14 @@ at integers.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
+
+from .config import FusionConfig
+from .geometry import backproject, project, sample_at
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +43,7 @@ class FusionParams:
     voxel_size: float
     trunc_voxels: float = 4.0
     depth_max: float = 1e9
-    weight_threshold: float = 2.0
+    weight_threshold: float = FusionConfig().weight_threshold
     block_resolution: int = 16
 
     def __post_init__(self) -> None:
@@ -52,7 +56,8 @@ class FusionParams:
 
 def fusion_params_from_stats(
     stats: dict, *, scale: float = 1.0, voxel_size: Optional[float] = None,
-    depth_max: Optional[float] = None, weight_threshold: float = 2.0, pixels_per_voxel: float = 2.0,
+    depth_max: Optional[float] = None, weight_threshold: float = FusionConfig().weight_threshold,
+    pixels_per_voxel: float = 2.0,
     max_voxels_per_axis: int = 768,
 ) -> FusionParams:
     """Choose TSDF settings from the SfM depth statistics.
@@ -75,6 +80,38 @@ def fusion_params_from_stats(
         depth_max = stats["p98_depth"] * 1.5 * scale
     return FusionParams(voxel_size=float(voxel_size), depth_max=float(depth_max),
                         weight_threshold=float(weight_threshold))
+
+
+def fusion_params_from_depths(
+    depth_maps: list[tuple[np.ndarray, np.ndarray]], *, voxel_size: Optional[float] = None,
+    depth_max: Optional[float] = None, weight_threshold: float = FusionConfig().weight_threshold,
+    samples_per_view: int = 2000,
+) -> FusionParams:
+    """Choose TSDF settings from depth maps alone (for folders without SfM statistics).
+
+    The same rule as :func:`fusion_params_from_stats`, with the statistics taken from
+    the depth maps: the median and 98th percentile of their valid depths (a regular
+    subsample of ``samples_per_view`` pixels per view), the median focal length of their
+    intrinsics; the extent is not known, so no cap on voxels per axis applies.
+
+    Parameters
+    ----------
+    depth_maps : list of ``(K (3, 3), depth (H, W))``, depth in output units, 0 = none.
+    """
+    zs, focals = [], []
+    for K, d in depth_maps:
+        v = d[np.isfinite(d) & (d > 0)]
+        if v.size:
+            step = max(1, v.size // samples_per_view)
+            zs.append(v[::step].astype(np.float64))
+        focals.append(0.5 * (K[0, 0] + K[1, 1]))
+    if not zs:
+        raise ValueError("no depth map has a valid depth")
+    z = np.concatenate(zs)
+    stats = {"median_depth": float(np.median(z)), "p98_depth": float(np.percentile(z, 98)),
+             "median_focal": float(np.median(focals)), "extent": 0.0}
+    return fusion_params_from_stats(stats, voxel_size=voxel_size, depth_max=depth_max,
+                                    weight_threshold=weight_threshold)
 
 
 def canonical_mesh(mesh):
@@ -207,27 +244,6 @@ class TSDFFusion:
         return pcd
 
 
-def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
-    """World points of every pixel centre.
-
-    Parameters
-    ----------
-    depth : (H, W) camera z, scene units (0 = none; those rows are still computed).
-    K : (3, 3) intrinsics, COLMAP pixel convention.
-    cam_from_world : (3, 4) pose.
-
-    Returns
-    -------
-    (H, W, 3) float64 points in the world frame.
-    """
-    H, W = depth.shape
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    z = depth.astype(np.float64)
-    Xc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
-    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    return (Xc - t) @ R  # R.T @ (Xc - t) per pixel
-
-
 def consistency_support(
     depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
     neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rel_tol: float = 0.01,
@@ -253,16 +269,112 @@ def consistency_support(
     X = backproject(depth, K, cam_from_world).reshape(-1, 3)
     has = depth.ravel() > 0
     support = np.zeros(depth.size, np.uint8)
+    Xh = X[has]
     for d_j, K_j, T_j in neighbours:
-        Xj = X[has] @ T_j[:, :3].T + T_j[:, 3]
-        z = Xj[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            col = np.floor(K_j[0, 0] * Xj[:, 0] / z + K_j[0, 2])
-            row = np.floor(K_j[1, 1] * Xj[:, 1] / z + K_j[1, 2])
-        Hj, Wj = d_j.shape
-        ok = (z > 0) & (col >= 0) & (col < Wj) & (row >= 0) & (row < Hj)
-        dj = np.zeros(len(z))
-        dj[ok] = d_j[row[ok].astype(np.int64), col[ok].astype(np.int64)]
+        uv, z = project(Xh, K_j, T_j)
+        dj, ok = sample_at(d_j, uv)
+        ok &= z > 0
         agree = ok & (dj > 0) & (np.abs(z - dj) <= rel_tol * dj)
         support[np.flatnonzero(has)[agree]] += 1
     return support.reshape(depth.shape)
+
+
+@dataclass
+class FusionView:
+    """One view as fusion sees it.
+
+    Attributes
+    ----------
+    name : image name.
+    K : (3, 3) undistorted intrinsics, pixels.
+    cam_from_world : (3, 4) pose, output units.
+    """
+
+    name: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+
+
+@dataclass
+class FusionOutcome:
+    """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud``, per-view
+    ``consistent_coverage`` (share of pixels with depth and enough support) and ``timings_s``."""
+
+    mesh: object
+    point_cloud: object
+    consistent_coverage: dict
+    timings_s: dict
+
+
+def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Callable[[str], np.ndarray],
+               load_color: Callable[[str], Optional[np.ndarray]], neighbours: dict[str, list[str]],
+               consistency_tol: float = 0.02, min_support: int = 0,
+               write_support: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
+               progress: bool = True) -> FusionOutcome:
+    """Multi-view consistency and TSDF fusion of a set of depth maps, in view order.
+
+    Parameters
+    ----------
+    views : the views to fuse, in the order they are integrated.
+    params : TSDF settings (output units).
+    load_depth : name -> (H, W) float32 depth (output units, 0 = none); called a few
+        times per view (a small cache keeps the neighbours' maps).
+    load_color : name -> (H, W, 3) uint8 RGB of the undistorted view, or None.
+    neighbours : name -> the names of the views each depth is checked against (empty:
+        no check for that view).
+    consistency_tol : relative depth difference under which a neighbour agrees.
+    min_support : pixels with fewer agreeing neighbours are not fused (0 = fuse all).
+    write_support : called with each view's (H, W) uint8 support counts.
+    device : "cpu", "cuda" or "auto" for the TSDF.
+
+    Returns
+    -------
+    :class:`FusionOutcome`.
+    """
+    from tqdm import tqdm
+
+    by_name = {v.name: v for v in views}
+    k_max = max((len(n) for n in neighbours.values()), default=0)
+    cache = _LRU(load_depth, size=2 * k_max + 2)
+    t0 = time.perf_counter()
+    t_consistency = 0.0
+    coverage = {}
+    tsdf = TSDFFusion(params, device=device)
+    for view in tqdm(views, desc="fusion", unit="view", disable=not progress):
+        depth = cache.get(view.name)
+        nb = [by_name[n] for n in neighbours.get(view.name, []) if n in by_name]
+        if nb:
+            t1 = time.perf_counter()
+            support = consistency_support(depth, view.K, view.cam_from_world,
+                                          [(cache.get(v.name), v.K, v.cam_from_world) for v in nb],
+                                          rel_tol=consistency_tol)
+            if write_support is not None:
+                write_support(view.name, support)
+            if min_support > 0:
+                depth = np.where(support >= min_support, depth, 0).astype(np.float32)
+            coverage[view.name] = float(((support >= max(min_support, 1)) & (depth > 0)).mean())
+            t_consistency += time.perf_counter() - t1
+        tsdf.integrate(depth, load_color(view.name), view.K, view.cam_from_world)
+    t_integrate = time.perf_counter() - t0 - t_consistency
+    t0 = time.perf_counter()
+    mesh = tsdf.mesh()
+    pcd = tsdf.point_cloud(mesh=mesh)
+    return FusionOutcome(mesh=mesh, point_cloud=pcd, consistent_coverage=coverage,
+                         timings_s={"consistency": t_consistency, "integrate": t_integrate,
+                                    "extract": time.perf_counter() - t0})
+
+
+class _LRU:
+    """A few views' depth maps (least recently used dropped)."""
+
+    def __init__(self, load: Callable[[str], np.ndarray], size: int):
+        self.load, self.size, self.items = load, size, {}
+
+    def get(self, name: str) -> np.ndarray:
+        if name in self.items:
+            self.items[name] = self.items.pop(name)
+        else:
+            self.items[name] = self.load(name)
+            while len(self.items) > self.size:
+                self.items.pop(next(iter(self.items)))
+        return self.items[name]

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import ImageReadError
 
-class ImageReadError(ValueError):
-    """An image file is missing or cannot be decoded; the message names the file."""
+__all__ = ["ImageReadError", "read_rgb", "encode_png", "decode_stored_png"]
 
 
 def read_rgb(path: Path | str) -> np.ndarray:

@@ -1,104 +1,135 @@
-"""The pipeline: stream views through sparse depth, prior, alignment and refinement,
-write each view's depth as it finishes, then fuse all finished views.
+"""The pipeline: two public stages, each resumable from ``OUT`` and callable alone.
 
-``densify(sparse_dir, image_dir, out_dir, **options)`` is the whole product;
-:func:`densify_view` is the per-view step over arrays, for use inside other tools.
-A run over a folder that already holds finished views with the same options
-reuses them (resume); ``overwrite=True`` starts afresh.
+* :func:`depth_stage` streams the views through sparse depth, prior, alignment and
+  refinement and writes each view's depth as it finishes, with the cameras, the scene
+  statistics and the per-view records.
+* :func:`fuse_stage` fuses any folder of depth maps that has ``cameras.json`` beside
+  them: multi-view consistency counts, TSDF, point cloud and mesh.
+* :func:`densify` runs both; :func:`densify_view` is the per-view step over arrays, for
+  use inside other tools.
+
+One view's data flow::
+
+    scene.load_view_image      -> (H, W, 3) uint8 undistorted RGB
+    sparse.sparse_depth_for_view -> SparseDepth (camera z at the SfM observations)
+    Prior.predict              -> PriorOutput (relative depth or disparity)
+    priors.relative_depth_from_prior -> relative depth
+    align.poisson_align        -> coarse metric depth
+    Refiner.refine             -> refined depth
+    export.write_depth         -> OUT/depth/<name>.npy + .png
+
+A run over a folder that already holds finished views with the same signature reuses
+them (resume); ``overwrite=True`` starts afresh.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
 import logging
-import os
-import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional, Union
 
 import numpy as np
+import pycolmap
 
 from . import export
-from .align import global_align, poisson_align
+from .align import global_align, lwlr_align, poisson_align
+from .config import DensifyConfig
+from .errors import DensifyError, EmptyResultError, SceneError
+from .fusion import FusionView, fuse_views, fusion_params_from_depths, fusion_params_from_stats
+from .geometry import sample_at
 from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
 from .refine import PassThroughRefiner, Refiner
-from .scene import SceneError, View, iter_views, load_view_image, read_reconstruction, scene_depth_statistics
+from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, append_view_record, depth_totals
+from .scene import (View, covisibility, iter_views, load_view_image, read_reconstruction, scene_depth_statistics,
+                    view_from_record)
 from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_for_view
+from .workspace import CAMERAS_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace
 
 logger = logging.getLogger(__name__)
 
-#: Options of :func:`densify` and their defaults. Lengths are in output units
-#: (SfM units, or metres when ``scale`` is given) unless said otherwise.
-DEFAULT_OPTIONS: dict[str, Any] = dict(
-    prior=None,                # "planar" (embedded, no model file), an ONNX model path/name, or a
-                               # Prior; None = $SFM_DENSIFY_PRIOR_MODEL if set, else "planar"
-    refiner=None,              # "none" (pass-through), an ONNX model path/name, or a Refiner;
-                               # None = $SFM_DENSIFY_REFINER_MODEL if set, else "none"
-    prior_sha256=None,         # expected sha256 of the prior model file
-    refiner_sha256=None,       # expected sha256 of the refiner model file
-    alignment="poisson",       # "poisson", "global" or "lwlr"
-    lam=1.0,                   # Poisson data-term weight per sparse point
-    holdout_fraction=0.0,      # share of SfM tracks withheld from the input and scored
-    holdout_seed=0,            # seed of the holdout split
-    min_points=3,              # views with fewer sparse points are skipped
-    max_image_size=-1,         # longest side of the undistorted views in pixels, -1 = native
-    scale=None,                # metres per SfM unit; None = outputs in SfM units
-    voxel_size=None,           # TSDF voxel edge (output units); None = from SfM depth statistics
-    depth_max=None,            # TSDF maximum depth (output units); None = from SfM statistics
-    weight_threshold=1.0,      # TSDF extraction: accumulated weight (views) strictly above this
-    consistency_views=4,       # neighbours (most shared SfM points) each depth is checked against
-    min_support=0,             # pixels fused only if this many neighbours agree (0 = fuse all)
-    consistency_tol=0.02,      # relative depth difference under which a neighbour agrees
-    device="auto",             # "cpu", "cuda" or "auto" for TSDF fusion and ONNX sessions
-    mesh=True,                 # write OUT/mesh.ply
-    max_views=None,            # process only the first N views (by name), None = all
-)
-
-#: Options that change the per-view depth: a resumed run must share them.
-_DEPTH_OPTIONS = ("prior", "refiner", "alignment", "lam", "holdout_fraction", "holdout_seed",
-                  "min_points", "max_image_size", "scale")
-
-_OUTPUTS = ("depth", "confidence", "sparse", "fused.ply", "mesh.ply", "report.json", "run.json", "cameras.json")
+#: Neighbours kept per view in ``scene_stats.json`` (the fusion stage uses the first
+#: ``consistency_views`` of those that have depth).
+STORED_NEIGHBOURS = 32
+#: Two views count as neighbours when they share at least this many SfM points.
+MIN_SHARED_POINTS = 10
 
 
-class DensifyError(RuntimeError):
-    """A run cannot proceed; the message says which file or option is wrong."""
+# ---------------------------------------------------------------------------- results
+
+
+@dataclass
+class ViewDepth:
+    """Per-view result of :func:`densify_view`.
+
+    Attributes
+    ----------
+    depth : (H, W) float32 depth, the sparse depth's units, 0 = none.
+    coarse : (H, W) float32 aligned depth before refinement.
+    timings : seconds per step (prior, align, refine).
+    """
+
+    depth: np.ndarray
+    coarse: np.ndarray
+    timings: dict
+
+
+@dataclass
+class DepthStageResult:
+    """What :func:`depth_stage` produced.
+
+    Attributes
+    ----------
+    out_dir : the output folder.
+    views : image name -> :class:`~sfm_densify.report.ViewRecord`, in name order.
+    totals : ``report.json["depth"]`` (see :func:`sfm_densify.report.depth_totals`).
+    resumed : names of the views reused from a previous run.
+    """
+
+    out_dir: Path
+    views: dict
+    totals: dict
+    resumed: set = field(default_factory=set)
+
+
+@dataclass
+class FuseStageResult:
+    """What :func:`fuse_stage` produced: the PLY paths (``mesh_ply`` None without a mesh) and
+    ``report.json["fusion"]``."""
+
+    out_dir: Path
+    fused_ply: Path
+    mesh_ply: Optional[Path]
+    summary: dict
 
 
 @dataclass
 class Result:
-    """What a run produced.
+    """What :func:`densify` produced.
 
     Attributes
     ----------
     out_dir : the output folder.
     fused_ply, mesh_ply : paths of the fused point cloud and mesh (None if not written).
     report : the content of ``OUT/report.json``.
+    views : image name -> :class:`~sfm_densify.report.ViewRecord`.
     """
 
     out_dir: Path
     fused_ply: Optional[Path]
     mesh_ply: Optional[Path]
     report: dict = field(default_factory=dict)
-
-    @property
-    def views(self) -> dict:
-        return self.report.get("views", {})
+    views: dict = field(default_factory=dict)
 
     def depth_path(self, image_name: str) -> Path:
-        return export.depth_paths(self.out_dir, image_name)[0]
+        """``OUT/depth/<image name>.npy``."""
+        return Workspace(self.out_dir).depth_paths(image_name)[0]
 
 
-@dataclass
-class ViewDepth:
-    """Per-view result: depth (H, W) float32 in SfM units (0 = none), coarse depth, timings (s)."""
-
-    depth: np.ndarray
-    coarse: np.ndarray
-    timings: dict
+# ---------------------------------------------------------------------------- one view
 
 
 def densify_view(
@@ -135,8 +166,6 @@ def densify_view(
         a, b = global_align(rel, sparse.depth, weights=sparse.weights, valid=valid)
         coarse = np.where(valid, np.maximum(a * rel + b, 0), 0).astype(np.float32)
     elif alignment == "lwlr":
-        from .align import lwlr_align
-
         coarse = lwlr_align(rel, sparse.depth, valid=valid).astype(np.float32)
     else:
         raise ValueError(f"unknown alignment {alignment!r} (poisson, global, lwlr)")
@@ -148,6 +177,9 @@ def densify_view(
     return ViewDepth(depth=depth, coarse=coarse, timings=t)
 
 
+# ---------------------------------------------------------------------------- stages setup
+
+
 def _providers(device: str) -> Optional[list[str]]:
     """onnxruntime execution providers for a device choice (None = the loader's default)."""
     if device == "cpu":
@@ -157,308 +189,356 @@ def _providers(device: str) -> Optional[list[str]]:
     return None
 
 
-def _resolve_spec(spec, env_var: str, builtin: str):
-    """An explicit choice wins; else the environment variable; else the built-in stage."""
-    if spec is None:
-        return os.environ.get(env_var) or builtin
-    return spec
-
-
-def _make_prior(options: dict) -> Prior:
-    spec = options["prior"]
+def make_prior(config: DensifyConfig) -> Prior:
+    """The prior stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
+    spec = config.depth.prior
     if spec == "planar":
         return default_prior()
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
     from .models import load_prior
 
-    return load_prior(spec, sha256=options["prior_sha256"], providers=_providers(options["device"]))
+    return load_prior(spec, sha256=config.depth.prior_sha256, providers=_providers(config.device))
 
 
-def _make_refiner(options: dict) -> Refiner:
-    spec = options["refiner"]
+def make_refiner(config: DensifyConfig) -> Refiner:
+    """The refiner stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
+    spec = config.depth.refiner
     if spec == "none":
         return PassThroughRefiner()
     if not isinstance(spec, (str, Path)):
         return spec
     from .models import load_refiner
 
-    return load_refiner(spec, sha256=options["refiner_sha256"], providers=_providers(options["device"]))
+    return load_refiner(spec, sha256=config.depth.refiner_sha256, providers=_providers(config.device))
 
 
-def _run_signature(options: dict, sparse_dir: Path, image_dir: Path) -> dict:
-    sig = {k: (str(options[k]) if isinstance(options[k], Path) else options[k]) for k in _DEPTH_OPTIONS}
-    for k in ("prior", "refiner"):
-        if not isinstance(sig[k], (str, type(None))):
-            sig[k] = getattr(sig[k], "name", type(sig[k]).__name__)
-    sig["sparse_dir"] = str(Path(sparse_dir).resolve())
-    sig["image_dir"] = str(Path(image_dir).resolve())
-    return sig
+def reconstruction_identity(rec: pycolmap.Reconstruction) -> str:
+    """sha256 of a reconstruction's content: cameras, image names and poses, point ids and coordinates."""
+    h = hashlib.sha256()
+    for cid in sorted(rec.cameras):
+        c = rec.cameras[cid]
+        h.update(f"cam {cid} {c.model.name} {c.width} {c.height}".encode())
+        h.update(np.asarray(c.params, dtype=np.float64).tobytes())
+    for iid in sorted(rec.images):
+        im = rec.images[iid]
+        h.update(f"img {iid} {im.name} {im.camera_id} {im.has_pose}".encode())
+        if im.has_pose:
+            h.update(np.asarray(im.cam_from_world().matrix(), dtype=np.float64).tobytes())
+    ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    h.update(ids.tobytes())
+    if len(ids):
+        h.update(np.array([rec.points3D[int(i)].xyz for i in ids], dtype=np.float64).tobytes())
+    return h.hexdigest()
 
 
-def _prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> dict:
-    """Create or reuse the output folder; return the previous report's views to reuse."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run_file = out_dir / "run.json"
-    if overwrite:
-        for name in _OUTPUTS:
-            p = out_dir / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-    elif run_file.exists():
-        try:
-            previous = json.loads(run_file.read_text())["signature"]
-        except (ValueError, KeyError) as exc:
-            raise DensifyError(f"{run_file}: unreadable ({exc}); use --overwrite to start afresh") from exc
-        if previous != signature:
-            diff = sorted(k for k in set(previous) | set(signature) if previous.get(k) != signature.get(k))
-            raise DensifyError(
-                f"{out_dir} holds a previous run with other options ({', '.join(diff)}); "
-                "use --overwrite to replace it or choose another output folder")
-    elif any((out_dir / n).exists() for n in ("depth", "fused.ply", "report.json")):
-        raise DensifyError(f"{out_dir} holds files that are not from sfm-densify; use --overwrite")
-    export.write_json(run_file, {"signature": signature, "version": 1})
-    report_file = out_dir / "report.json"
-    if report_file.exists() and not overwrite:
-        try:
-            return json.loads(report_file.read_text()).get("views", {})
-        except ValueError:
-            logger.warning("%s: unreadable, finished views are kept but their statistics are lost", report_file)
-    return {}
-
-
-def _heldout_metrics(rec, view: View, depth: np.ndarray, held: set[int], scale: float) -> dict:
+def _heldout_score(rec, view: View, depth: np.ndarray, held: set[int], scale: float) -> HeldoutScore:
     """REL and delta1 of a view's depth at the withheld tracks it observed."""
     uv, z, _, _, _ = observations(rec, view, only=held)
     if len(z) == 0:
-        return {"n": 0}
-    col = np.floor(uv[:, 0]).astype(int)
-    row = np.floor(uv[:, 1]).astype(int)
-    ok = (col >= 0) & (col < view.width) & (row >= 0) & (row < view.height)
-    pred = np.zeros(len(z))
-    pred[ok] = depth[row[ok], col[ok]]
+        return HeldoutScore(observations=0)
+    pred, _ = sample_at(depth, uv)
     m = depth_metrics(pred, z * scale)
     if m["n"] == 0:
-        return {"n": int(len(z)), "n_predicted": 0}
-    # sums as well as means, so that totals weigh every observation alike
-    return {"n": int(len(z)), "n_predicted": m["n"], "rel_sum": m["rel"] * m["n"],
-            "delta1_count": int(round(m["delta1"] * m["n"])), "rel": m["rel"], "delta1": m["delta1"]}
+        return HeldoutScore(observations=int(len(z)))
+    return HeldoutScore(observations=int(len(z)), predicted=m["n"], rel=m["rel"], delta1=m["delta1"])
 
 
-def densify(sparse_dir: Path | str, image_dir: Path | str, out_dir: Path | str, *,
-            overwrite: bool = False, progress: bool = True, **options) -> Result:
-    """Densify a COLMAP reconstruction: per-view metric depth, fused point cloud and mesh.
+def _load_reconstruction(sparse: Union[Path, str, pycolmap.Reconstruction]):
+    """(reconstruction, JSON identity for the signature)."""
+    if isinstance(sparse, pycolmap.Reconstruction):
+        if sparse.num_reg_images() == 0:
+            raise SceneError("the given reconstruction has no registered image")
+        return sparse, {"reconstruction_sha256": reconstruction_identity(sparse)}
+    return read_reconstruction(sparse), {"sparse_dir": str(Path(sparse).resolve())}
+
+
+def _config(config: Optional[DensifyConfig], preset: str, options: dict) -> DensifyConfig:
+    if config is None:
+        return DensifyConfig.from_preset(preset, **options)
+    return config.with_options(**options) if options else config
+
+
+# ---------------------------------------------------------------------------- depth stage
+
+
+def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str, pycolmap.Reconstruction],
+                image_dir: Path | str, out_dir: Path | str, *, overwrite: bool = False,
+                progress: bool = True, preset: str = "default", **options) -> DepthStageResult:
+    """Per-view dense depth of a COLMAP reconstruction, written to ``out_dir``.
 
     Parameters
     ----------
-    sparse_dir : COLMAP model folder (binary or text), or its parent holding ``0/``.
+    config : the run's :class:`~sfm_densify.config.DensifyConfig` (None: ``preset``).
+    reconstruction : a COLMAP model folder (binary or text, or its parent holding ``0/``)
+        or an in-memory ``pycolmap.Reconstruction``.
     image_dir : folder the COLMAP image names are relative to.
-    out_dir : output folder (layout in :mod:`sfm_densify.export`).
-    overwrite : discard a previous run in ``out_dir`` instead of resuming it.
-    progress : show progress bars.
-    **options : see :data:`DEFAULT_OPTIONS`.
+    out_dir : output folder (layout in :mod:`sfm_densify.workspace`).
+    overwrite : delete a previous run in ``out_dir`` first instead of resuming it.
+    progress : show a progress bar.
+    preset, **options : a preset name and flat option overrides (when ``config`` is None,
+        or on top of it).
+
+    Writes ``depth/``, ``cameras.json``, ``sparse/``, ``scene_stats.json``,
+    ``views.jsonl``, ``run.json`` and the ``depth`` and ``settings`` parts of
+    ``report.json``.
 
     Returns
     -------
-    :class:`Result`. Raises :class:`DensifyError` / :class:`SceneError` with a one-line
-    message naming the file when the input cannot be used.
+    :class:`DepthStageResult`.
+
+    Raises
+    ------
+    SceneError, ModelError, ConfigError : input that cannot be used (the message names it).
+    EmptyResultError : no view could be densified (after writing the report).
     """
     from tqdm import tqdm
 
-    unknown = set(options) - set(DEFAULT_OPTIONS)
-    if unknown:
-        raise TypeError(f"unknown densify option(s): {', '.join(sorted(unknown))}")
-    opts = {**DEFAULT_OPTIONS, **options}
-    opts["prior"] = _resolve_spec(opts["prior"], "SFM_DENSIFY_PRIOR_MODEL", "planar")
-    opts["refiner"] = _resolve_spec(opts["refiner"], "SFM_DENSIFY_REFINER_MODEL", "none")
-    sparse_dir, image_dir, out_dir = Path(sparse_dir), Path(image_dir), Path(out_dir)
+    cfg = _config(config, preset, options).resolved()
+    dcfg = cfg.depth
+    image_dir, ws = Path(image_dir), Workspace(out_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder not found")
-    scale = 1.0 if opts["scale"] is None else float(opts["scale"])
-    if not (np.isfinite(scale) and scale > 0):
-        raise DensifyError(f"scale must be a positive number of metres per SfM unit, got {opts['scale']}")
-    units = "SfM units" if opts["scale"] is None else "metres"
+    scale = dcfg.scale_factor
     t_start = time.perf_counter()
 
-    rec = read_reconstruction(sparse_dir)
+    rec, rec_identity = _load_reconstruction(reconstruction)
     stats = scene_depth_statistics(rec)
-    signature = _run_signature(opts, sparse_dir, image_dir)
-    reused = _prepare_out_dir(out_dir, signature, overwrite)
-    prior, refiner = _make_prior(opts), _make_refiner(opts)
-    held = heldout_point_ids(rec.points3D.keys(), opts["holdout_fraction"], opts["holdout_seed"])
+    signature = {"depth": cfg.depth_signature(),
+                 "inputs": {**rec_identity, "image_dir": str(image_dir.resolve())}}
+    previous = ws.prepare(signature, overwrite)
+    prior, refiner = make_prior(cfg), make_refiner(cfg)
+    held = heldout_point_ids(rec.points3D.keys(), dcfg.holdout_fraction, dcfg.holdout_seed)
     # one PNG quantum for the whole run, from the model alone, so resumed views agree
     depth_unit = float(stats["max_depth"] * 4.0 * scale / 65535.0)
-    export.write_png_scale(out_dir, depth_unit, units)
+    export.write_png_scale(ws.root, depth_unit, dcfg.units)
 
-    entries = list(iter_views(rec, max_image_size=opts["max_image_size"]))
-    if opts["max_views"] is not None:
-        entries = entries[: int(opts["max_views"])]
-    report_views: dict[str, dict] = {}
+    entries = list(iter_views(rec, max_image_size=dcfg.max_image_size))
+    if dcfg.max_views is not None:
+        entries = entries[: dcfg.max_views]
+    records: dict[str, ViewRecord] = {}
+    resumed: set[str] = set()
     usable: list[View] = []
 
-    def save_report(extra: Optional[dict] = None) -> dict:
-        rep = {"units": units, "scale": scale, "scene": stats, "views": report_views}
-        if extra:
-            rep.update(extra)
-        export.write_json(out_dir / "report.json", rep)
-        return rep
+    def finish(record: ViewRecord) -> None:
+        records[record.name] = record
+        append_view_record(ws / VIEWS_FILE, record)
+        if record.status == SKIPPED:
+            logger.warning("skipping %s: %s", record.name, record.reason)
 
     bar = tqdm(entries, desc="depth", unit="view", disable=not progress)
     for view, name, reason in bar:
         bar.set_postfix_str(name[-30:])
         if view is None:
-            logger.warning("skipping %s: %s", name, reason)
-            report_views[name] = {"skipped": True, "reason": reason}
+            finish(ViewRecord(name=name, status=SKIPPED, reason=reason))
             continue
-        npy = export.depth_paths(out_dir, name)[0]
-        if npy.exists():
-            entry = dict(reused.get(name) or {"skipped": False})
-            entry["resumed"] = True
-            report_views[name] = entry
+        npy = ws.depth_paths(name)[0]
+        old = previous.get(name)
+        if npy.exists() and old is not None and old.status == DONE:
+            records[name] = old
+            resumed.add(name)
             usable.append(view)
             continue
         t0 = time.perf_counter()
         try:
             image = load_view_image(view, image_dir)
-        except (SceneError, ValueError) as exc:
-            logger.warning("skipping %s: %s", name, exc)
-            report_views[name] = {"skipped": True, "reason": str(exc)}
-            save_report()
+        except SceneError as exc:
+            finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id))
             continue
         t_load = time.perf_counter() - t0
         t0 = time.perf_counter()
         sparse = sparse_depth_for_view(rec, view, exclude=held)
         t_sparse = time.perf_counter() - t0
-        if sparse.count < opts["min_points"]:
-            reason = f"{sparse.count} SfM point(s) observed, fewer than min_points={opts['min_points']}"
-            logger.warning("skipping %s: %s", name, reason)
-            report_views[name] = {"skipped": True, "reason": reason, "sparse_points": sparse.count}
-            save_report()
+        if sparse.count < dcfg.min_points:
+            finish(ViewRecord(
+                name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
+                reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}"))
             continue
         vd = densify_view(image, sparse, view.K, prior=prior, refiner=refiner,
-                          alignment=opts["alignment"], lam=opts["lam"])
+                          alignment=dcfg.alignment, lam=dcfg.lam)
         depth = vd.depth * np.float32(scale)
         t0 = time.perf_counter()
-        export.write_depth(out_dir, name, depth, depth_unit)
+        export.write_depth(ws.root, name, depth, depth_unit)
         t_write = time.perf_counter() - t0
-        entry = {
-            "skipped": False, "sparse_points": sparse.count, "collisions": sparse.n_collisions,
-            "coverage": float((depth > 0).mean()), "width": view.width, "height": view.height,
-            "timings_s": {"load": t_load, "sparse": t_sparse, **vd.timings, "write": t_write},
-        }
-        if held:
-            entry["heldout"] = _heldout_metrics(rec, view, depth, held, scale)
-        report_views[name] = entry
+        finish(ViewRecord(
+            name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
+            sparse_points=sparse.count, collisions=sparse.n_collisions, coverage=float((depth > 0).mean()),
+            timings_s={"load": t_load, "sparse": t_sparse, **vd.timings, "write": t_write},
+            heldout=_heldout_score(rec, view, depth, held, scale) if held else None))
         usable.append(view)
-        save_report()
     bar.close()
 
+    if usable:
+        export.write_cameras(ws.root, usable, scale)
+    ids = {v.image_id: v.name for v in usable}
+    neighbours = covisibility(rec, [v.image_id for v in usable], min_shared=MIN_SHARED_POINTS,
+                              max_neighbours=STORED_NEIGHBOURS)
+    export.write_json(ws / SCENE_STATS_FILE, {
+        "units": dcfg.units, "scale": scale, "sfm_depth_statistics": stats,
+        "sfm_depth_statistics_units": "SfM units",
+        "neighbours": {ids[i]: [[ids[j], n] for j, n in nb] for i, nb in neighbours.items()},
+    })
+    totals = depth_totals(records, resumed, time.perf_counter() - t_start)
+    ws.update_report(units=dcfg.units, scale=scale, scene=stats, settings=_settings(cfg), depth=totals)
     if not usable:
-        save_report({"totals": _totals(report_views, 0.0)})
-        raise DensifyError(f"no usable view in {sparse_dir} (see {out_dir / 'report.json'})")
-
-    export.write_cameras(out_dir, usable, scale)
-    fused, mesh_path, fusion_info = _fuse(out_dir, usable, rec, image_dir, stats, scale, opts, progress,
-                                          report_views)
-    totals = _totals(report_views, time.perf_counter() - t_start)
-    totals.update(fusion_info)
-    rep = save_report({"totals": totals})
-    return Result(out_dir=out_dir, fused_ply=fused, mesh_ply=mesh_path, report=rep)
+        raise EmptyResultError(f"no usable view in the reconstruction (see {ws / 'report.json'})")
+    return DepthStageResult(out_dir=ws.root, views=records, totals=totals, resumed=resumed)
 
 
-class _DepthCache:
-    """A few views' depth maps read back from ``OUT/depth`` (least recently used dropped)."""
-
-    def __init__(self, out_dir: Path, size: int):
-        self.out_dir, self.size, self.items = out_dir, size, {}
-
-    def get(self, name: str) -> np.ndarray:
-        if name in self.items:
-            self.items[name] = self.items.pop(name)
-        else:
-            self.items[name] = np.load(export.depth_paths(self.out_dir, name)[0])
-            while len(self.items) > self.size:
-                self.items.pop(next(iter(self.items)))
-        return self.items[name]
+def _settings(cfg: DensifyConfig) -> dict:
+    """The flat options, JSON-ready (model objects by name)."""
+    out = {}
+    for k, v in cfg.flat().items():
+        if not (v is None or isinstance(v, (str, int, float, bool))):
+            v = getattr(v, "name", str(v))
+        out[k] = v
+    out["preset"] = cfg.preset
+    return out
 
 
-def _fuse(out_dir: Path, views: list[View], rec, image_dir: Path, stats: dict, scale: float,
-          opts: dict, progress: bool, report_views: dict):
-    from tqdm import tqdm
+# ---------------------------------------------------------------------------- fusion stage
 
-    from .fusion import TSDFFusion, consistency_support, fusion_params_from_stats
-    from .scene import covisible_images
 
-    params = fusion_params_from_stats(stats, scale=scale, voxel_size=opts["voxel_size"],
-                                      depth_max=opts["depth_max"],
-                                      weight_threshold=opts["weight_threshold"])
-    k, min_support = int(opts["consistency_views"]), int(opts["min_support"])
-    by_id = {v.image_id: v for v in views}
-    neighbours = covisible_images(rec, list(by_id), k=k) if k > 0 else {i: [] for i in by_id}
-    cache = _DepthCache(out_dir, size=2 * k + 2)
-    t0 = time.perf_counter()
-    t_consistency = 0.0
-    tsdf = TSDFFusion(params, device=opts["device"])
-    for view in tqdm(views, desc="fusion", unit="view", disable=not progress):
-        depth = cache.get(view.name)
-        T = view.cam_from_world.copy()
-        T[:, 3] *= scale
-        if neighbours[view.image_id]:
-            t1 = time.perf_counter()
-            nb = []
-            for j in neighbours[view.image_id]:
-                Tj = by_id[j].cam_from_world.copy()
-                Tj[:, 3] *= scale
-                nb.append((cache.get(by_id[j].name), by_id[j].K, Tj))
-            support = consistency_support(depth, view.K, T, nb, rel_tol=opts["consistency_tol"])
-            export.write_bytes(out_dir / "confidence" / f"{view.name}.png", export.encode_png(support))
-            if min_support > 0:
-                depth = np.where(support >= min_support, depth, 0).astype(np.float32)
-            entry = report_views.get(view.name, {})
-            entry["consistent_coverage"] = float(((support >= max(min_support, 1)) & (depth > 0)).mean())
-            t_consistency += time.perf_counter() - t1
+def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_dir: Optional[Path | str] = None,
+               progress: bool = True, preset: str = "default", **options) -> FuseStageResult:
+    """Fuse the depth maps of a folder into ``fused.ply`` and ``mesh.ply``.
+
+    Parameters
+    ----------
+    config : the run's config (only its fusion part and device are used; None: ``preset``).
+    out_dir : a folder with ``cameras.json`` and ``depth/<image name>.npy`` (output units),
+        such as :func:`depth_stage` writes.
+    image_dir : where the original images are, for colours; default: the one recorded in
+        ``run.json``. Without images the cloud has no colours (logged).
+    progress : show a progress bar.
+
+    The TSDF voxel size and ``depth_max`` come from ``scene_stats.json`` (the SfM depth
+    statistics), or, for a folder without it, from the depth maps themselves: the
+    median and 98th percentile of their valid depths and the median focal length; the
+    consistency check then has no neighbours (logged). Writes ``confidence/``,
+    ``fused.ply``, ``mesh.ply`` and the ``fusion`` part of ``report.json``.
+
+    Raises
+    ------
+    DensifyError : the folder has no ``cameras.json`` or no depth map.
+    EmptyResultError : nothing was fused (0 points).
+    """
+    cfg = _config(config, preset, options)
+    fcfg = cfg.fusion
+    ws = Workspace(out_dir)
+    cameras = ws.read_json(CAMERAS_FILE)
+    if not isinstance(cameras, dict) or not cameras:
+        raise DensifyError(f"{ws / CAMERAS_FILE}: missing or empty; fuse needs the cameras written "
+                           "beside the depth maps (run the depth stage first)")
+    views = {name: view_from_record(name, rec) for name, rec in cameras.items()}
+    names = [n for n in views if ws.depth_paths(n)[0].exists()]
+    if not names:
+        raise DensifyError(f"{ws.depth_dir}: no depth map of any view in {CAMERAS_FILE}")
+    missing = len(views) - len(names)
+    if missing:
+        logger.warning("%d view(s) of %s have no depth map and are left out", missing, CAMERAS_FILE)
+
+    def load_depth(name: str) -> np.ndarray:
+        return np.load(ws.depth_paths(name)[0])
+
+    stats_file = ws.read_json(SCENE_STATS_FILE)
+    if isinstance(stats_file, dict) and "sfm_depth_statistics" in stats_file:
+        params = fusion_params_from_stats(stats_file["sfm_depth_statistics"], scale=float(stats_file["scale"]),
+                                          voxel_size=fcfg.voxel_size, depth_max=fcfg.depth_max,
+                                          weight_threshold=fcfg.weight_threshold)
+        stored = stats_file.get("neighbours", {})
+        source = "SfM depth statistics (scene_stats.json)"
+    else:
+        params = fusion_params_from_depths([(views[n].K, load_depth(n)) for n in names],
+                                           voxel_size=fcfg.voxel_size, depth_max=fcfg.depth_max,
+                                           weight_threshold=fcfg.weight_threshold)
+        stored = {}
+        source = "the depth maps (no scene_stats.json)"
+        logger.warning("%s: no %s; voxel size and depth_max come from the depth maps, and the "
+                       "consistency check has no neighbours", ws.root, SCENE_STATS_FILE)
+    available = set(names)
+    k = fcfg.consistency_views
+    neighbours = {n: [m for m, _ in stored.get(n, []) if m in available][:k] if k > 0 else [] for n in names}
+
+    if image_dir is None:
+        run = ws.read_json(RUN_FILE, {}) or {}
+        image_dir = ((run.get("signature") or {}).get("inputs") or {}).get("image_dir")
+    image_dir = Path(image_dir) if image_dir else None
+    if image_dir is None or not image_dir.is_dir():
+        logger.warning("no image folder%s: the fused cloud has no colours",
+                       f" at {image_dir}" if image_dir else "")
+        image_dir = None
+
+    def load_color(name: str) -> Optional[np.ndarray]:
+        if image_dir is None:
+            return None
         try:
-            color = load_view_image(view, image_dir)
-        except (SceneError, ValueError):
-            color = None
-        tsdf.integrate(depth, color, view.K, T)
-    t_integrate = time.perf_counter() - t0 - t_consistency
+            return load_view_image(views[name], image_dir)
+        except SceneError:
+            return None
+
+    def write_support(name: str, support: np.ndarray) -> None:
+        export.write_bytes(ws.confidence_path(name), export.encode_png(support))
+
+    outcome = fuse_views([FusionView(n, views[n].K, views[n].cam_from_world) for n in names], params,
+                         load_depth=load_depth, load_color=load_color, neighbours=neighbours,
+                         consistency_tol=fcfg.consistency_tol, min_support=fcfg.min_support,
+                         write_support=write_support, device=cfg.device, progress=progress)
     t0 = time.perf_counter()
-    mesh = tsdf.mesh()
-    pcd = tsdf.point_cloud(mesh=mesh)
-    fused = out_dir / "fused.ply"
-    export.write_point_cloud(fused, pcd)
+    fused = ws / "fused.ply"
+    export.write_point_cloud(fused, outcome.point_cloud)
     mesh_path = None
-    if opts["mesh"]:
-        mesh_path = out_dir / "mesh.ply"
-        export.write_mesh(mesh_path, mesh)
-    info = {
-        "fusion": {**asdict(params), "units": "metres" if opts["scale"] else "SfM units",
-                   "consistency_views": k, "min_support": min_support,
-                   "consistency_tol": opts["consistency_tol"]},
-        "fused_points": len(pcd.points), "mesh_vertices": len(mesh.vertices),
-        "mesh_triangles": len(mesh.triangles),
-        "timings_s_fusion": {"consistency": t_consistency, "integrate": t_integrate,
-                             "extract_and_write": time.perf_counter() - t0},
+    if fcfg.mesh:
+        mesh_path = ws / "mesh.ply"
+        export.write_mesh(mesh_path, outcome.mesh)
+    units = (stats_file or {}).get("units") if isinstance(stats_file, dict) else None
+    summary = {
+        "params": {"voxel_size": params.voxel_size, "trunc_voxels": params.trunc_voxels,
+                   "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
+                   "block_resolution": params.block_resolution},
+        "params_from": source, "units": units or "units of the depth maps",
+        "consistency_views": k, "min_support": fcfg.min_support, "consistency_tol": fcfg.consistency_tol,
+        "views": len(names), "fused_points": len(outcome.point_cloud.points),
+        "mesh_vertices": len(outcome.mesh.vertices), "mesh_triangles": len(outcome.mesh.triangles),
+        "consistent_coverage": outcome.consistent_coverage,
+        "timings_s": {**outcome.timings_s, "write": time.perf_counter() - t0},
     }
-    return fused, mesh_path, info
+    ws.update_report(fusion=summary)
+    if summary["fused_points"] == 0:
+        raise EmptyResultError(
+            f"nothing was fused: 0 points in {fused} (no surface seen by more than "
+            f"{params.weight_threshold:g} view(s); see {ws / 'report.json'})")
+    return FuseStageResult(out_dir=ws.root, fused_ply=fused, mesh_ply=mesh_path, summary=summary)
 
 
-def _totals(views: dict, wall: float) -> dict:
-    done = [v for v in views.values() if not v.get("skipped")]
-    stages: dict[str, float] = {}
-    for v in done:
-        for k, s in v.get("timings_s", {}).items():
-            stages[k] = stages.get(k, 0.0) + s
-    tot = {"views": len(views), "done": len(done), "skipped": len(views) - len(done),
-           "resumed": sum(1 for v in done if v.get("resumed")), "timings_s": stages, "wall_s": wall}
-    held = [v["heldout"] for v in done if v.get("heldout", {}).get("n_predicted")]
-    if held:
-        n = sum(h["n_predicted"] for h in held)
-        tot["heldout"] = {"observations": sum(h["n"] for h in held), "predicted": n,
-                          "rel": sum(h["rel_sum"] for h in held) / n,
-                          "delta1": sum(h["delta1_count"] for h in held) / n}
-    return tot
+# ---------------------------------------------------------------------------- both
 
+
+def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Path | str, out_dir: Path | str, *,
+            config: Optional[DensifyConfig] = None, preset: str = "default", overwrite: bool = False,
+            progress: bool = True, **options) -> Result:
+    """Densify a COLMAP reconstruction: per-view metric depth, fused point cloud and mesh.
+
+    Parameters
+    ----------
+    sparse_dir : COLMAP model folder (binary or text), its parent holding ``0/``, or an
+        in-memory ``pycolmap.Reconstruction``.
+    image_dir : folder the COLMAP image names are relative to.
+    out_dir : output folder (layout in :mod:`sfm_densify.workspace`).
+    config : a :class:`~sfm_densify.config.DensifyConfig`; None builds one from ``preset``.
+    preset : preset name ("default", "fast").
+    overwrite : discard a previous run in ``out_dir`` instead of resuming it.
+    progress : show progress bars.
+    **options : flat option overrides (see :mod:`sfm_densify.config`), e.g. ``lam=2``.
+
+    Returns
+    -------
+    :class:`Result`. Raises :class:`~sfm_densify.errors.SfmDensifyError` subclasses with a
+    one-line message naming the file or option when the input cannot be used.
+    """
+    cfg = _config(config, preset, options)
+    depth = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=progress)
+    fused = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=progress)
+    report = Workspace(out_dir).read_json("report.json", {})
+    return Result(out_dir=Path(out_dir), fused_ply=fused.fused_ply, mesh_ply=fused.mesh_ply, report=report,
+                  views=depth.views)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Literal, Optional, Protocol, runtime_checkable
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -86,27 +86,19 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
 
 
-def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int,
-                         *, image: Optional[np.ndarray] = None, max_ratio: float = np.inf,
-                         edge_values: Optional[np.ndarray] = None) -> np.ndarray:
+def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int) -> np.ndarray:
     """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
-
-    With an ``image``, triangles whose vertex ``edge_values`` (default: ``values``;
-    positive, e.g. depth) differ by more than a factor ``max_ratio`` (they span a depth discontinuity, where a plane through them is
-    wrong) are filled edge-aware instead: each pixel takes the value of the vertex
-    whose colour is closest to its own.
 
     Parameters
     ----------
     uv : (N, 2) pixel coordinates (COLMAP convention) of the samples.
     values : (N,) sample values.
     height, width : output size in pixels.
-    image : (H, W, 3) uint8 RGB or None.
-    max_ratio : vertex-value ratio above which a triangle counts as a discontinuity.
 
     Returns
     -------
-    (H, W) float64 at pixel centres; NaN outside the convex hull.
+    (H, W) float64 at pixel centres; NaN outside the convex hull (and everywhere when
+    fewer than 3 samples, or all on one line).
     """
     from scipy.spatial import Delaunay, QhullError
 
@@ -125,135 +117,71 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     T = tri.transform[s]
     b2 = np.einsum("nij,nj->ni", T[:, :2], xy[inside] - T[:, 2])
     bary = np.concatenate([b2, 1 - b2.sum(1, keepdims=True)], axis=1)
-    vert = tri.simplices[s]
-    vals = values[vert]
-    flat = np.sum(bary * vals, axis=1)
-    if image is not None and np.isfinite(max_ratio):
-        ev = values if edge_values is None else np.asarray(edge_values, dtype=np.float64)
-        vmin, vmax = ev[tri.simplices].min(1), ev[tri.simplices].max(1)
-        jump = (vmax > max_ratio * vmin)[s]
-        if jump.any():
-            img = image.reshape(-1, 3).astype(np.float32)
-            col = np.clip(np.floor(uv).astype(int), 0, [width - 1, height - 1])
-            vert_rgb = img[col[:, 1] * width + col[:, 0]]
-            pix = img[np.flatnonzero(inside)[jump]]
-            d = np.sum((vert_rgb[vert[jump]] - pix[:, None, :]) ** 2, axis=2)
-            d -= 1e-3 * bary[jump]  # ties go to the nearer vertex
-            flat[jump] = vals[jump][np.arange(jump.sum()), np.argmin(d, axis=1)]
-    out.ravel()[np.flatnonzero(inside)] = flat
+    vals = values[tri.simplices[s]]
+    out.ravel()[np.flatnonzero(inside)] = np.sum(bary * vals, axis=1)
     return out
-
-
-def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -> np.ndarray:
-    """Edge-preserving guided filter (He et al. 2010) with a grey guide.
-
-    Parameters
-    ----------
-    guide : (H, W) float guide image, values in [0, 1].
-    src : (H, W) float map to filter.
-    radius : box radius in pixels.
-    eps : regularisation; larger smooths more across guide edges.
-    """
-    import cv2
-
-    k = (2 * radius + 1, 2 * radius + 1)
-    box = lambda x: cv2.boxFilter(x, cv2.CV_64F, k, borderType=cv2.BORDER_REFLECT)  # noqa: E731
-    mean_i, mean_p = box(guide), box(src)
-    cov_ip = box(guide * src) - mean_i * mean_p
-    var_i = box(guide * guide) - mean_i * mean_i
-    a = cov_ip / (var_i + eps)
-    b = mean_p - a * mean_i
-    return box(a) * guide + box(b)
-
-
-#: interpolation spaces of :class:`PlanarPrior`: (from depth, back to depth)
-_SPACES = {
-    "disparity": (lambda z: 1.0 / z, lambda x: 1.0 / x),
-    "depth": (lambda z: z, lambda x: x),
-    "log": (np.log, np.exp),
-}
 
 
 class PlanarPrior:
     """The embedded default prior: piecewise-planar completion of the sparse depth.
 
-    Needs no model file. The sparse depth is interpolated linearly over the
-    Delaunay triangulation of the observed pixels, in depth (default), log-depth or
-    disparity (1 / depth, exact on planar triangles since inverse depth is affine
-    in the pixel on a plane). Pixels outside the triangulation take the nearest
-    observed value, up to ``max_extrapolation`` (a fraction of the image diagonal)
-    beyond it; farther pixels are invalid. A disparity interpolation is returned as
-    a disparity prior (alignment fits it in disparity space), the others as depth.
+    Needs no model file. The sparse depth is interpolated linearly in depth over the
+    Delaunay triangulation of the observed pixels. Pixels outside the triangulation
+    take the nearest observed value, up to ``max_extrapolation`` (a fraction of the
+    image diagonal) beyond it; farther pixels are invalid.
 
-    Why depth space: on the embedded example (24 views), depth / log / disparity
-    gave REL 0.074 / 0.067 / 0.063 but F-score at 2% of the diagonal 0.967 / 0.942 /
-    0.916: across depth edges disparity interpolation pulls the background (the
-    floor, seen at grazing angles) towards the foreground, which REL (divided by
-    the true depth) punishes less than the 3D distance does.
-
-    Two image-guided variants are options, off by default because they measured
-    worse (README, "Embedded prior"):
-
-    * ``edge_ratio``: triangles whose vertex values differ by more than this factor
-      span a depth edge; their pixels take the vertex of the closest colour (default
-      example: F at 2% 0.967 -> 0.855).
-    * ``guide_radius``: a guided filter on the image smooths the log map (lund's
-      withheld SfM points: median relative error 1.5% -> 3.6% at radius 0.01, since
-      image edges there are mostly texture).
+    Inside the triangulation this *is* linear interpolation, so an alignment has
+    nothing to correct there; the prior's contribution is the short extrapolation band.
+    Interpolating in depth (rather than in log depth or disparity) keeps grazing
+    surfaces, such as a floor seen at a low angle, from being pulled towards the
+    foreground across depth edges; the variants that measured worse are listed in
+    ``docs/embedded-prior.md``.
 
     Parameters
     ----------
-    space : "depth", "log" or "disparity": where the interpolation is linear.
-    edge_ratio : vertex depth ratio marking a depth-edge triangle (inf = off).
     max_extrapolation : how far beyond the triangulation the nearest value is used,
         as a fraction of the image diagonal (inf = everywhere).
-    guide_radius : guided-filter radius as a fraction of the image diagonal (0 = off).
-    guide_eps : guided-filter regularisation (guide values in [0, 1]).
     """
 
     name = "planar"
 
-    def __init__(self, space: str = "depth", edge_ratio: float = np.inf, max_extrapolation: float = 0.03,
-                 guide_radius: float = 0.0, guide_eps: float = 1e-3):
-        if space not in _SPACES:
-            raise ValueError(f"planar prior space must be one of {sorted(_SPACES)}, got {space!r}")
-        self.space = space
-        self.edge_ratio = edge_ratio
+    def __init__(self, max_extrapolation: float = 0.03):
+        if not max_extrapolation >= 0:
+            raise ValueError(f"max_extrapolation must be >= 0, got {max_extrapolation}")
         self.max_extrapolation = max_extrapolation
-        self.guide_radius = guide_radius
-        self.guide_eps = guide_eps
 
     def predict(self, image: np.ndarray, sparse_depth: np.ndarray) -> PriorOutput:
+        """Dense relative (here: already metric) depth of one view.
+
+        Parameters
+        ----------
+        image : (H, W, 3) uint8 RGB (unused: the planar prior looks at the depth only).
+        sparse_depth : (H, W) camera z, 0 = no observation.
+
+        Returns
+        -------
+        :class:`PriorOutput` of kind "depth", in the sparse depth's units.
+        """
         sparse_depth = np.asarray(sparse_depth, dtype=np.float64)
         H, W = sparse_depth.shape
         known = np.isfinite(sparse_depth) & (sparse_depth > 0)
         rows, cols = np.nonzero(known)
         if len(rows) == 0:
             raise ValueError("planar prior: the view has no sparse depth")
-        to_space, from_space = _SPACES[self.space]
-        in_space = np.zeros((H, W))
-        in_space[known] = to_space(sparse_depth[known])
+        values = np.zeros((H, W))
+        values[known] = sparse_depth[known]
         uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
-        dense = planar_interpolation(uv, in_space[rows, cols], H, W, image=image,
-                                     max_ratio=self.edge_ratio, edge_values=sparse_depth[rows, cols])
+        dense = planar_interpolation(uv, values[rows, cols], H, W)
         miss = ~np.isfinite(dense)
         valid = np.ones((H, W), dtype=bool)
         if miss.any():
-            dense[miss] = nearest_fill(in_space, known)[miss]
+            dense[miss] = nearest_fill(values, known)[miss]
             if np.isfinite(self.max_extrapolation) and (~miss).any():
                 import cv2
 
                 dist = cv2.distanceTransform(miss.astype(np.uint8), cv2.DIST_L2, 5)
                 valid = dist <= self.max_extrapolation * np.hypot(H, W)
-        depth = from_space(dense)
-        r = int(round(self.guide_radius * np.hypot(H, W)))
-        if r > 0 and image is not None:
-            grey = image.astype(np.float64).mean(axis=2) / 255.0
-            # filter the log so that the result stays positive
-            depth = np.exp(guided_filter(grey, np.log(np.maximum(depth, 1e-12)), r, self.guide_eps))
-        if self.space == "disparity":
-            return PriorOutput(values=(1.0 / depth).astype(np.float32), kind="disparity", valid=valid)
-        return PriorOutput(values=depth.astype(np.float32), kind="depth", valid=valid)
+        return PriorOutput(values=dense.astype(np.float32), kind="depth", valid=valid)
 
 
 def default_prior() -> Prior:

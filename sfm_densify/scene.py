@@ -24,16 +24,20 @@ from typing import Iterator, Optional
 import numpy as np
 import pycolmap
 
+from .errors import SceneError
+from .geometry import camera_center
 from .imageio import read_rgb
 
 logger = logging.getLogger(__name__)
 
+__all__ = [
+    "SceneError", "View", "find_model_dir", "read_reconstruction", "undistorted_pinhole", "pinhole_K",
+    "iter_views", "view_from_record", "undistortion_maps", "load_view_image", "scene_depth_statistics",
+    "covisibility", "covisible_images",
+]
+
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 _MODEL_FILES = ("cameras", "images", "points3D")
-
-
-class SceneError(ValueError):
-    """The input reconstruction or an image cannot be used; the message names the file."""
 
 
 @dataclass
@@ -47,7 +51,9 @@ class View:
     camera : the original (possibly distorted) pycolmap camera.
     undistorted_camera : PINHOLE pycolmap camera of the undistorted view.
     K : (3, 3) float64 intrinsics of the undistorted view, pixels.
-    cam_from_world : (3, 4) float64 pose, world (SfM units) to camera.
+    cam_from_world : (3, 4) float64 pose, world to camera, in the units of the model it
+        came from (SfM units from :func:`iter_views`; output units from
+        :func:`view_from_record`).
     """
 
     image_id: int
@@ -72,9 +78,36 @@ class View:
 
     @property
     def center(self) -> np.ndarray:
-        """(3,) camera centre in the world frame, SfM units."""
-        R, t = self.cam_from_world[:, :3], self.cam_from_world[:, 3]
-        return -R.T @ t
+        """(3,) camera centre in the world frame, in the pose's units."""
+        return camera_center(self.cam_from_world)
+
+    def source_camera_record(self) -> dict:
+        """The original camera as a JSON-ready dict (model, width, height, params)."""
+        c = self.camera
+        return {"model": c.model.name, "width": int(c.width), "height": int(c.height),
+                "params": [float(x) for x in np.asarray(c.params, dtype=np.float64)]}
+
+
+def view_from_record(name: str, record: dict) -> View:
+    """Rebuild a :class:`View` from its ``OUT/cameras.json`` entry.
+
+    Parameters
+    ----------
+    name : the image name.
+    record : ``{"image_id", "width", "height", "K", "cam_from_world", "camera"}`` with the
+        undistorted intrinsics, the pose in output units and the original camera
+        (``{"model", "width", "height", "params"}``), as :func:`sfm_densify.export.write_cameras`
+        writes them.
+    """
+    K = np.asarray(record["K"], dtype=np.float64)
+    src = record.get("camera") or {"model": "PINHOLE", "width": record["width"],
+                                   "height": record["height"], "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    camera = pycolmap.Camera(model=src["model"], width=int(src["width"]), height=int(src["height"]),
+                             params=list(src["params"]))
+    ucam = pycolmap.Camera(model="PINHOLE", width=int(record["width"]), height=int(record["height"]),
+                           params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    return View(image_id=int(record.get("image_id", 0)), name=name, camera=camera, undistorted_camera=ucam,
+                K=K, cam_from_world=np.asarray(record["cam_from_world"], dtype=np.float64))
 
 
 def find_model_dir(sparse_dir: Path | str) -> Path:
@@ -274,14 +307,15 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
     )
 
 
-def covisible_images(rec: pycolmap.Reconstruction, image_ids: list[int], k: int = 4,
-                     min_shared: int = 10) -> dict[int, list[int]]:
-    """The ``k`` images (among ``image_ids``) that share the most SfM points with each.
+def covisibility(rec: pycolmap.Reconstruction, image_ids: list[int], *, min_shared: int = 10,
+                 max_neighbours: Optional[int] = None) -> dict[int, list[tuple[int, int]]]:
+    """For each image, the images (among ``image_ids``) that share SfM points with it.
 
     Returns
     -------
-    image id -> list of up to k neighbour ids, most shared points first (ties by id);
-    neighbours share at least ``min_shared`` points.
+    image id -> list of ``(neighbour id, shared point count)``, most shared first (ties
+    by id), only neighbours sharing at least ``min_shared`` points, at most
+    ``max_neighbours`` of them.
     """
     wanted = set(image_ids)
     shared: dict[int, dict[int, int]] = {i: {} for i in image_ids}
@@ -292,5 +326,12 @@ def covisible_images(rec: pycolmap.Reconstruction, image_ids: list[int], k: int 
             for b in ids:
                 if a != b:
                     row[b] = row.get(b, 0) + 1
-    return {i: [j for j, n in sorted(shared[i].items(), key=lambda x: (-x[1], x[0]))
-                if n >= min_shared][:k] for i in image_ids}
+    return {i: [(j, n) for j, n in sorted(shared[i].items(), key=lambda x: (-x[1], x[0]))
+                if n >= min_shared][:max_neighbours] for i in image_ids}
+
+
+def covisible_images(rec: pycolmap.Reconstruction, image_ids: list[int], k: int = 4,
+                     min_shared: int = 10) -> dict[int, list[int]]:
+    """The ``k`` images (among ``image_ids``) that share the most SfM points with each
+    (at least ``min_shared``), most shared first, ties by id."""
+    return {i: [j for j, _ in nb][:k] for i, nb in covisibility(rec, image_ids, min_shared=min_shared).items()}

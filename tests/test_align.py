@@ -119,12 +119,12 @@ def test_solver_reports_iterations_and_converges():
     system = poisson_system(prior, _sparse(truth, ys, xs))
     r, _ = solve_poisson_system(system, rtol=1e-6)
     # relative residual of the returned correction in the full (padded) system
-    A_r = (system["d"] + np.pad(system["cx"], ((0, 0), (1, 0)))[:, :-1] + system["cx"]
-           + np.pad(system["cy"], ((1, 0), (0, 0)))[:-1] + system["cy"]) * r[1:-1, 1:-1]
+    A_r = (system.d + np.pad(system.cx, ((0, 0), (1, 0)))[:, :-1] + system.cx
+           + np.pad(system.cy, ((1, 0), (0, 0)))[:-1] + system.cy) * r[1:-1, 1:-1]
     rr = r[1:-1, 1:-1]
-    A_r -= system["cx"] * np.roll(rr, -1, 1) + np.roll(system["cx"] * rr, 1, 1)
-    A_r -= system["cy"] * np.roll(rr, -1, 0) + np.roll(system["cy"] * rr, 1, 0)
-    res = np.linalg.norm(system["b"] - A_r) / np.linalg.norm(system["b"])
+    A_r -= system.cx * np.roll(rr, -1, 1) + np.roll(system.cx * rr, 1, 1)
+    A_r -= system.cy * np.roll(rr, -1, 0) + np.roll(system.cy * rr, 1, 0)
+    res = np.linalg.norm(system.b - A_r) / np.linalg.norm(system.b)
     assert res < 2e-6
 
 

@@ -1,11 +1,10 @@
 """End to end on the tiny embedded example: render -> pycolmap SfM -> densify -> score vs GT.
 
-Thresholds were measured on the tiny preset (seed 0) with the default pipeline
-(piecewise-planar prior, Poisson alignment, consistency filter, weight_threshold 1):
-F@2% = 0.715, P@2% = 0.942, mean per-view REL = 0.090, coverage 0.93 (earlier pipeline
-versions: F@2% 0.69-0.72, REL 0.089-0.094). They are set with margin so that small
-changes of the SfM (thread scheduling) or of the pipeline's tuning do not flip them,
-while a broken stage (wrong frame, units, pixel convention) does.
+Bands: measured on the tiny scene (seed 0) with the default preset, over four fresh
+builds of the scene (pycolmap's threaded SfM varies by a point or two): F@2% 0.783,
+F@1% 0.638-0.640, P@2% 0.897-0.908, mean per-view REL 0.094, coverage 0.932. The bands
+allow 0.05 below the measured F-scores and precision, 0.03 below the coverage and 10%
+above the REL, so a real regression of a stage fails while SfM jitter does not.
 """
 
 import json
@@ -14,12 +13,13 @@ import numpy as np
 import pytest
 
 import sfm_densify
-from sfm_densify.evaluate import Evaluator
+from sfm_densify.demo.evaluate import Evaluator
 
-F2_MIN = 0.55
-P2_MIN = 0.80
-REL_MAX = 0.15
-COVERAGE_MIN = 0.8
+F2_MIN = 0.783 - 0.05
+F1_MIN = 0.638 - 0.05
+P2_MIN = 0.897 - 0.05
+REL_MAX = 0.094 * 1.10
+COVERAGE_MIN = 0.932 - 0.03
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_outputs_written(densified, tiny_example):
     out = densified.out_dir
     assert (out / "fused.ply").exists() and (out / "mesh.ply").exists()
     rep = json.loads((out / "report.json").read_text())
-    assert rep["totals"]["done"] == 8
+    assert rep["depth"]["done"] == 8
     for name in tiny_example.image_names():
         d = np.load(out / "depth" / f"{name}.npy")
         assert d.dtype == np.float32 and d.shape == tiny_example.gt_depth(name).shape
@@ -60,6 +60,7 @@ def test_fscore_and_depth_against_ground_truth(densified, evaluator):
     row = evaluator.output_row(densified.out_dir)
     print({k: row[k] for k in ("rel", "delta1", "coverage", "1%", "2%", "n_points")})
     assert row["2%"]["fscore"] > F2_MIN
+    assert row["1%"]["fscore"] > F1_MIN
     assert row["2%"]["precision"] > P2_MIN
     assert row["rel"] < REL_MAX
     assert row["coverage"] > COVERAGE_MIN

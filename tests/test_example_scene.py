@@ -4,8 +4,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from sfm_densify.example import (Renderer, camera_poses, intrinsics, look_at, procedural_scene,
-                                 render_depth)
+from sfm_densify.demo.example import camera_poses, intrinsics
+from sfm_densify.demo.scenes import Renderer, look_at, procedural_scene, render_depth
 
 
 def _plane_mesh(n, d, half=50.0):
@@ -70,7 +70,7 @@ def test_miss_is_zero_depth_and_background():
 
 
 def test_look_at_target_projects_to_principal_point():
-    K = intrinsics("default")
+    K = intrinsics("standard")
     P = look_at([3.0, 1.0, 1.5], [0.2, -0.3, 0.6])
     X = P[:, :3] @ np.array([0.2, -0.3, 0.6]) + P[:, 3]
     uv = (K @ X)[:2] / X[2]
@@ -168,7 +168,7 @@ def test_trimesh_input_matches_open3d():
 
 
 def test_linear_interpolation_is_exact_on_a_plane_and_does_not_extrapolate():
-    from sfm_densify.evaluate import linear_interpolation
+    from sfm_densify.demo.evaluate import linear_interpolation
 
     rng = np.random.default_rng(0)
     uv = rng.uniform([10, 10], [50, 30], (40, 2))
@@ -181,7 +181,7 @@ def test_linear_interpolation_is_exact_on_a_plane_and_does_not_extrapolate():
 
 
 def test_fit_sim3_and_backproject_known_transform():
-    from sfm_densify.evaluate import backproject, camera_center, fit_sim3
+    from sfm_densify.demo.evaluate import backproject, camera_center, fit_sim3
 
     gt = {f"v{k}": P for k, P in enumerate(camera_poses("tiny", 0))}
     s, t = 0.37, np.array([1.0, -2.0, 0.5])
@@ -206,7 +206,7 @@ def test_fit_sim3_and_backproject_known_transform():
 
 
 def test_sample_mesh_density_and_visibility():
-    from sfm_densify.evaluate import sample_mesh, visible_mask
+    from sfm_densify.demo.evaluate import sample_mesh, visible_mask
 
     m = _plane_mesh([0, 0, 1], 3.0, half=1.0)  # 2 m x 2 m square at z = 3
     pts = sample_mesh(np.asarray(m.vertices), np.asarray(m.triangles), 0.02)
@@ -230,7 +230,7 @@ def test_sample_mesh_density_and_visibility():
 def test_sfm_on_featureless_images_fails_loudly(tmp_path):
     import cv2
 
-    from sfm_densify import example
+    from sfm_densify.demo import example
 
     img_dir = tmp_path / "images"
     img_dir.mkdir()
@@ -244,17 +244,17 @@ def test_sfm_on_featureless_images_fails_loudly(tmp_path):
 
 
 def test_too_few_registered_images_fails_loudly(tmp_path, monkeypatch):
-    from sfm_densify import example
+    from sfm_densify.demo import example
 
     class FewRegistered:
         def num_reg_images(self):
             return 2
 
-    monkeypatch.setitem(example.PRESETS, "tiny", example.Preset(n_views=4, width=64, height=48,
-                                                                arc_deg=40.0, supersample=1))
+    monkeypatch.setitem(example.SCENES, "tiny", example.SceneSpec(n_views=4, width=64, height=48,
+                                                                  arc_deg=40.0, supersample=1))
     monkeypatch.setattr(example, "_run_sfm", lambda *a, **k: FewRegistered())
     with pytest.raises(RuntimeError, match=r"registered only 2 of 4 rendered images"):
-        example.build_example(tmp_path / "ex", preset="tiny")
+        example.build_example(tmp_path / "ex", scene="tiny")
     # nothing marks the folder as a finished example
     assert not (tmp_path / "ex" / "gt" / "cameras.json").exists()
     with pytest.raises(FileNotFoundError):

@@ -10,7 +10,7 @@ from onnx import TensorProto, helper
 
 from sfm_densify.models import (ModelError, ModelNotFoundError, file_sha256, load_prior, load_refiner,
                                 resolve_model_path)
-from sfm_densify.models.testing import make_tiny_prior_onnx, make_tiny_refiner_onnx, save_model
+from helpers.onnx_models import make_tiny_prior_onnx, make_tiny_refiner_onnx, save_model
 
 
 def test_resolve_path_name_env_and_cache(tmp_path, monkeypatch):

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("onnx")
 
 import sfm_densify
-from sfm_densify.models.testing import make_tiny_prior_onnx, make_tiny_refiner_onnx
+from helpers.onnx_models import make_tiny_prior_onnx, make_tiny_refiner_onnx
 
 VIEWS = 2
 
@@ -56,10 +56,31 @@ def test_moge_prior_masked_pixels_stay_out(tiny_example, models, tmp_path):
 
 
 def test_exported_ldcm_refiner_end_to_end(tiny_example, models, tmp_path):
+    """The exported LDCM network (random weights) in the pipeline gives, at every view, the
+    depth that PyTorch computes from the same inputs: the coarse depth of a prior-only run,
+    the view's sparse depth and image, through the adapter's documented pre/post-processing."""
     pytest.importorskip("torch")
-    from sfm_densify.models.export import export_ldcm_onnx
+    from sfm_densify.models import load_refiner
+    from sfm_densify.models.export import build_model, export_ldcm_onnx, torch_points
+    from sfm_densify.scene import iter_views, load_view_image, read_reconstruction
+    from sfm_densify.sparse import sparse_depth_for_view
 
     res = export_ldcm_onnx(None, tmp_path / "ldcm_small.onnx", config="small", height=238, width=322)
+    coarse_run = _run(tiny_example, tmp_path / "coarse", prior=str(models["da2"]))
     r = _run(tiny_example, tmp_path / "ldcm", prior=str(models["da2"]), refiner=str(res.path))
+    net = build_model(None, "small", height=238, width=322)
+    adapter = load_refiner(res.path)
+    rec = read_reconstruction(tiny_example.sparse_dir)
+    views = {v.name: v for v, _, _ in iter_views(rec) if v is not None}
+    coarse = _depths(coarse_run.out_dir, tiny_example)
     for name, d in _depths(r.out_dir, tiny_example).items():
-        assert np.isfinite(d).all() and (d > 0).mean() > 0.5
+        view = views[name]
+        image = load_view_image(view, tiny_example.image_dir)
+        sparse = sparse_depth_for_view(rec, view).depth
+        feeds, placement = adapter.preprocess(image, sparse, coarse[name])
+        expected = adapter.postprocess(torch_points(net, feeds), placement, image.shape[:2], coarse[name],
+                                       view.K).depth
+        ok = expected > 0
+        assert ok.mean() > 0.5
+        np.testing.assert_array_equal(d > 0, ok)
+        np.testing.assert_allclose(d[ok], expected[ok], rtol=1e-4)

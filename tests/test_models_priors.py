@@ -7,7 +7,7 @@ pytest.importorskip("onnx")
 
 from sfm_densify.models import DepthAnythingV2Prior, MoGePrior, load_prior
 from sfm_densify.models import processing as P
-from sfm_densify.models.testing import make_tiny_prior_onnx
+from helpers.onnx_models import make_tiny_prior_onnx
 
 
 def _img(h, w, seed=0):

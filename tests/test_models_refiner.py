@@ -7,7 +7,7 @@ pytest.importorskip("onnx")
 
 from sfm_densify.models import LDCMRefiner, load_refiner
 from sfm_densify.models import processing as P
-from sfm_densify.models.testing import make_tiny_refiner_onnx
+from helpers.onnx_models import make_tiny_refiner_onnx
 from sfm_densify.refine import Refiner
 
 K = np.array([[30.0, 0, 20.0], [0, 30.0, 14.0], [0, 0, 1]])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sfm_densify.patterns import (
+from sfm_densify.demo.patterns import (
     PAPER_PATTERNS,
     keypoints,
     lidar_lines,

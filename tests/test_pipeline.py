@@ -4,7 +4,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -12,9 +11,10 @@ import pytest
 
 import sfm_densify
 from scenes import plane_depth, plane_project
-from sfm_densify.pipeline import DensifyError
+from sfm_densify.errors import ConfigError, DensifyError, EmptyResultError, ModelNotFoundError, SceneError
 from sfm_densify.refine import PassThroughRefiner
-from sfm_densify.scene import SceneError, iter_views, read_reconstruction
+from sfm_densify.report import read_view_records
+from sfm_densify.scene import iter_views, read_reconstruction
 
 
 def _gt(project, name):
@@ -31,7 +31,7 @@ def plane(tmp_path):
 def test_plane_depth_and_outputs(plane, tmp_path):
     out = tmp_path / "out"
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, holdout_fraction=0.1)
-    assert res.report["totals"]["done"] == len(plane.names)
+    assert res.report["depth"]["done"] == len(plane.names)
     for name in plane.names:
         view, gt = _gt(plane, name)
         d = np.load(res.depth_path(name))
@@ -54,9 +54,9 @@ def test_plane_depth_and_outputs(plane, tmp_path):
     import open3d as o3d
     pts = np.asarray(o3d.io.read_point_cloud(str(res.fused_ply)).points)
     assert len(pts) > 500
-    assert np.percentile(np.abs(pts[:, 2] - plane.plane_z), 95) < res.report["totals"]["fusion"]["voxel_size"]
+    assert np.percentile(np.abs(pts[:, 2] - plane.plane_z), 95) < res.report["fusion"]["params"]["voxel_size"]
     assert res.mesh_ply.exists()
-    held = res.report["totals"]["heldout"]
+    held = res.report["depth"]["heldout"]
     assert held["predicted"] > 20 and held["rel"] < 0.01 and held["delta1"] == 1.0
 
 
@@ -87,10 +87,11 @@ def test_missing_and_corrupt_images_are_skipped(plane, tmp_path):
     (plane.image_dir / plane.names[1]).write_bytes(b"not an image at all")
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "out", progress=False)
     v = res.views
-    assert v[plane.names[0]]["skipped"] and "image file not found" in v[plane.names[0]]["reason"]
-    assert plane.names[0] in v[plane.names[0]]["reason"]
-    assert v[plane.names[1]]["skipped"] and "cannot decode" in v[plane.names[1]]["reason"]
-    assert res.report["totals"]["done"] == len(plane.names) - 2
+    assert v[plane.names[0]].skipped and "image file not found" in v[plane.names[0]].reason
+    assert plane.names[0] in v[plane.names[0]].reason
+    assert v[plane.names[1]].skipped and "cannot decode" in v[plane.names[1]].reason
+    assert res.report["depth"]["skipped_views"] == {n: v[n].reason for n in plane.names[:2]}
+    assert res.report["depth"]["done"] == len(plane.names) - 2
     assert not res.depth_path(plane.names[0]).exists()
 
 
@@ -105,9 +106,9 @@ def test_views_with_too_few_points_are_skipped(tmp_path):
             rec.delete_observation(image_id, i)
     rec.write_binary(str(p.sparse_dir))
     res = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False)
-    assert res.views[p.names[0]]["skipped"] and res.views[p.names[0]]["sparse_points"] == 1
-    assert res.views[p.names[1]]["skipped"] and "0 SfM point" in res.views[p.names[1]]["reason"]
-    assert res.report["totals"]["done"] == len(p.names) - 2
+    assert res.views[p.names[0]].skipped and res.views[p.names[0]].sparse_points == 1
+    assert res.views[p.names[1]].skipped and "0 SfM point" in res.views[p.names[1]].reason
+    assert res.report["depth"]["done"] == len(p.names) - 2
 
 
 def test_nan_in_model(tmp_path):
@@ -117,17 +118,19 @@ def test_nan_in_model(tmp_path):
     rec.points3D[pid].xyz = np.array([np.nan, 0.0, np.inf])
     rec.write_binary(str(p.sparse_dir))
     res = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False)
-    assert res.report["totals"]["done"] == len(p.names)
+    assert res.report["depth"]["done"] == len(p.names)
     for name in p.names:
         assert np.isfinite(np.load(res.depth_path(name))).all()
     # a camera with NaN parameters: every view of it is skipped with the reason
     cam = rec.cameras[1]
     cam.params = np.array([np.nan, 48.0, 36.0, 0.0])
     rec.write_binary(str(p.sparse_dir))
-    with pytest.raises(DensifyError, match="no usable view"):
+    with pytest.raises(EmptyResultError, match="no usable view"):
         sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out2", progress=False)
+    records = read_view_records(tmp_path / "out2" / "views.jsonl")
+    assert len(records) == len(p.names) and all("non-finite" in r.reason for r in records.values())
     rep = json.loads((tmp_path / "out2" / "report.json").read_text())
-    assert all("non-finite" in v["reason"] for v in rep["views"].values())
+    assert rep["depth"]["done"] == 0 and rep["depth"]["skipped"] == len(p.names)
 
 
 def test_previous_run_and_resume(plane, tmp_path):
@@ -153,7 +156,7 @@ def test_previous_run_and_resume(plane, tmp_path):
     mtimes = {p: p.stat().st_mtime_ns for p in done}
     # the same options (the refiner is named "none" either way) resume: finished views are reused
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False)
-    assert res.report["totals"]["resumed"] == 2 and res.report["totals"]["done"] == len(plane.names)
+    assert res.report["depth"]["resumed"] == 2 and res.report["depth"]["done"] == len(plane.names)
     assert all(p.stat().st_mtime_ns == m for p, m in mtimes.items())
     # other options on the same folder: a clear error, nothing lost
     with pytest.raises(DensifyError, match="previous run with other options.*lam"):
@@ -161,7 +164,7 @@ def test_previous_run_and_resume(plane, tmp_path):
     assert all(p.exists() for p in done)
     # --overwrite starts afresh
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, lam=5.0, overwrite=True)
-    assert res.report["totals"]["resumed"] == 0
+    assert res.report["depth"]["resumed"] == 0
 
 
 def test_foreign_output_folder_is_refused(plane, tmp_path):
@@ -180,7 +183,7 @@ def test_bad_input_errors_name_the_file(tmp_path):
     p = plane_project(tmp_path / "s")
     with pytest.raises(SceneError, match="nowhere: image folder not found"):
         sfm_densify.densify(p.sparse_dir, tmp_path / "nowhere", tmp_path / "out", progress=False)
-    with pytest.raises(TypeError, match="unknown densify option"):
+    with pytest.raises(ConfigError, match=r"unknown option.*'voxelsize' \(did you mean 'voxel_size'\?\)"):
         sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False, voxelsize=1)
 
 
@@ -226,10 +229,10 @@ def test_png_writing_survives_pycolmap_first(plane, tmp_path):
 def test_model_environment_variables(plane, tmp_path, monkeypatch):
     monkeypatch.setenv("SFM_DENSIFY_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("SFM_DENSIFY_PRIOR_MODEL", "no-such-model")
-    with pytest.raises(Exception, match="no-such-model") as info:
+    with pytest.raises(ModelNotFoundError, match="no-such-model") as info:
         sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "a", progress=False)
     assert str(tmp_path / "cache") in str(info.value)  # says where it looked
     # an explicit choice wins over the environment
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "b", progress=False,
                               prior="planar", mesh=False)
-    assert res.report["totals"]["done"] == len(plane.names)
+    assert res.report["depth"]["done"] == len(plane.names)

@@ -3,46 +3,27 @@
 import numpy as np
 import pytest
 
-from sfm_densify.priors import PlanarPrior, PriorOutput, nearest_fill, planar_interpolation, relative_depth_from_prior
+from sfm_densify.priors import PlanarPrior, PriorOutput, nearest_fill, relative_depth_from_prior
 
 
-def _tilted_plane_depth(H, W):
-    """Camera z of a tilted plane, f = 100 px: 1/z is affine in the pixel."""
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    return 1.0 / (0.2 + 0.001 * u - 0.0005 * v)
-
-
-def test_planar_prior_is_exact_on_a_plane():
-    H, W = 60, 80
-    gt = _tilted_plane_depth(H, W)
-    rng = np.random.default_rng(1)
-    sparse = np.zeros((H, W))
-    idx = rng.choice(H * W, 40, replace=False)
-    sparse.ravel()[idx] = gt.ravel()[idx]
-    out = PlanarPrior(space="disparity").predict(np.zeros((H, W, 3), np.uint8), sparse)
-    assert out.kind == "disparity" and out.valid.mean() > 0.8
-    depth, valid = relative_depth_from_prior(out, sparse)
-    inside = np.isfinite(planar_interpolation(np.stack([idx % W + 0.5, idx // W + 0.5], 1), gt.ravel()[idx], H, W))
-    assert inside.mean() > 0.7
-    np.testing.assert_allclose(depth[inside], gt[inside], rtol=1e-5)
-
-
-@pytest.mark.parametrize("space,field", [
-    ("depth", lambda u, v: 2.0 + 0.01 * u + 0.02 * v),
-    ("log", lambda u, v: np.exp(0.5 + 0.003 * u - 0.002 * v)),
-])
-def test_planar_prior_is_exact_on_its_own_space(space, field):
+def test_planar_prior_is_exact_on_an_affine_depth_and_extrapolates_a_band():
     H, W = 40, 50
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    gt = field(u, v)
+    gt = 2.0 + 0.01 * u + 0.02 * v
     sparse = np.zeros((H, W))
     sparse[::6, ::7] = gt[::6, ::7]
-    out = PlanarPrior(space=space, max_extrapolation=np.inf).predict(np.zeros((H, W, 3), np.uint8), sparse)
+    out = PlanarPrior(max_extrapolation=np.inf).predict(np.zeros((H, W, 3), np.uint8), sparse)
     assert out.kind == "depth" and out.valid.all()
     hull = (u >= 0.5) & (u <= 49.5 - 7 + 0.01) & (v <= 36.5 + 0.01)
     np.testing.assert_allclose(out.values[hull], gt[hull], rtol=1e-5)
-    with pytest.raises(ValueError, match="space"):
-        PlanarPrior(space="inverse")
+    # beyond the hull the nearest value is used, only up to 3% of the diagonal by default
+    band = PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), sparse)
+    np.testing.assert_array_equal(band.values[hull], out.values[hull])
+    # the samples span rows 0-36; 3% of the 64 px diagonal is 1.9 px: row 37 is kept, 38 is not
+    assert band.valid[:37].all()
+    assert band.valid[37].all() and not band.valid[38:].any()
+    with pytest.raises(ValueError, match="max_extrapolation"):
+        PlanarPrior(max_extrapolation=-1)
 
 
 def test_nearest_fill():
@@ -56,7 +37,8 @@ def test_nearest_fill():
 
 def test_disparity_prior_fitted_in_disparity_space():
     H, W = 30, 40
-    gt = _tilted_plane_depth(H, W)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    gt = 1.0 / (0.2 + 0.001 * u - 0.0005 * v)  # a tilted plane: 1/z is affine in the pixel
     rel_disp = 3.0 / gt + 0.7  # affine in disparity, not in depth
     sparse = np.zeros((H, W))
     sparse[::7, ::9] = gt[::7, ::9]

@@ -20,6 +20,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..geometry import lower_median
 from .onnx_model import (
     META_CONTRACT,
     META_FAMILY,
@@ -75,8 +76,7 @@ def example_inputs(height: int, width: int, *, seed: int = 0, density: float = 0
     coarse = (field_ * (1 + 0.01 * rng.standard_normal((height, width)))).astype(np.float32)
     coarse[: max(1, height // 10)] = 0
     image = rng.random((1, 3, height, width), dtype=np.float32)
-    valid = sparse[sparse > 0]
-    med = float(np.partition(valid, (valid.size - 1) // 2)[(valid.size - 1) // 2]) if valid.size else 1.0
+    med = lower_median(sparse)
     return {
         "image": image,
         "sparse_depth": sparse[None, None],

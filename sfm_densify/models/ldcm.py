@@ -2,7 +2,7 @@
 
 This module holds the *network only*; pre- and post-processing (resizing,
 padding, median normalisation, turning the point map into depth) live in
-:mod:`sfm_densify.models.refiner` as pure array functions, and the export to
+:mod:`sfm_densify.models.processing` as pure array functions, and the export to
 the ONNX contract in :mod:`sfm_densify.models.export`. It is imported lazily
 (torch is an optional dependency, needed only to export).
 
@@ -39,9 +39,8 @@ import torch.nn.functional as F
 
 logger = logging.getLogger(__name__)
 
-PATCH_SIZE = 14
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from ..geometry import IMAGENET_MEAN, IMAGENET_STD
+from ..geometry import VIT_PATCH_SIZE as PATCH_SIZE
 
 
 @dataclass(frozen=True)

@@ -21,11 +21,12 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..config import PRIOR_ENV, REFINER_ENV  # noqa: F401  (re-exported by sfm_densify.models)
+from ..errors import ModelError, ModelNotFoundError
+
 logger = logging.getLogger(__name__)
 
 CACHE_ENV = "SFM_DENSIFY_CACHE"
-PRIOR_ENV = "SFM_DENSIFY_PRIOR_MODEL"
-REFINER_ENV = "SFM_DENSIFY_REFINER_MODEL"
 DEFAULT_CACHE = "~/.cache/sfm-densify/models"
 
 META_PREFIX = "sfm_densify."
@@ -39,17 +40,11 @@ META_NORMALIZATION = META_PREFIX + "input_normalization"  # "imagenet" | "none"
 HOW_TO_GET = (
     "To get one: export the LDCM refiner from the authors' checkpoint with "
     "`sfm-densify export-onnx ldcm.pt ldcm.onnx`; for a prior, download a Depth Anything V2 "
-    "(or MoGe) ONNX export by hand and pass its path (--prior-model PATH), set {env}, "
+    "(or MoGe) ONNX export by hand and pass its path (--prior PATH), set {env}, "
     "or copy it into the cache folder {cache} (see docs/models.md)."
 )
 
 
-class ModelError(ValueError):
-    """A model file that cannot be used: not ONNX, wrong inputs, wrong output kind, bad checksum."""
-
-
-class ModelNotFoundError(FileNotFoundError):
-    """No model file at the path, or none of that name in the cache folder."""
 
 
 def cache_dir() -> Path:

@@ -15,11 +15,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import geometry
+
 logger = logging.getLogger(__name__)
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-PATCH = 14
+IMAGENET_MEAN = np.array(geometry.IMAGENET_MEAN, dtype=np.float32)
+IMAGENET_STD = np.array(geometry.IMAGENET_STD, dtype=np.float32)
+PATCH = geometry.VIT_PATCH_SIZE
 
 
 # ----------------------------------------------------------------- sizes
@@ -274,34 +276,16 @@ def pointmap_to_depth(points: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(points[..., 2], dtype=np.float32)
 
 
-def points_from_depth(depth: np.ndarray, K: np.ndarray, pixel_center: float = 0.5) -> np.ndarray:
-    """Back-project (H, W) depth (z) with pinhole intrinsics K (3, 3), pixels.
+def points_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame points of a (H, W) z-depth with pinhole K (3, 3), pixels.
 
-    Pixel (row v, column u) maps to ``((u + c - cx) / fx * z, (v + c - cy) / fy * z, z)``
-    with ``c = pixel_center``: 0.5 is COLMAP's convention (the centre of the
-    top-left pixel is at (0.5, 0.5)); use 0 for K's whose pixel centres are integers.
-
-    Returns
-    -------
-    (H, W, 3) float32 camera-frame points, units of ``depth``.
+    COLMAP's pixel convention (the centre of the top-left pixel is at (0.5, 0.5)); see
+    :func:`sfm_densify.geometry.depth_to_camera_points`.
     """
-    h, w = depth.shape
-    K = np.asarray(K, dtype=np.float64)
-    u = (np.arange(w) + pixel_center - K[0, 2]) / K[0, 0]
-    v = (np.arange(h) + pixel_center - K[1, 2]) / K[1, 1]
-    z = depth.astype(np.float32)
-    return np.stack([u[None, :] * z, v[:, None] * z, z], axis=-1).astype(np.float32)
+    return geometry.depth_to_camera_points(np.asarray(depth, dtype=np.float32),
+                                           np.asarray(K, dtype=np.float64)).astype(np.float32)
 
 
 def sparse_median(sparse: np.ndarray, default: float = 1.0) -> float:
-    """Median of the valid (> 0, finite) sparse depths, as the LDCM authors take it.
-
-    The lower median (element ``(n - 1) // 2`` of the sorted values, what
-    ``torch.nanmedian`` gives); ``default`` when there are none.
-    """
-    v = np.asarray(sparse, dtype=np.float32)
-    v = v[np.isfinite(v) & (v > 0)]
-    if v.size == 0:
-        return float(default)
-    k = (v.size - 1) // 2
-    return float(np.partition(v, k)[k])
+    """The LDCM depth scale: lower median of the valid sparse depths (:func:`sfm_densify.geometry.lower_median`)."""
+    return geometry.lower_median(sparse, default)

@@ -1,97 +1,16 @@
-"""Embedded example: a procedural, textured scene rendered offline, then a real SfM.
+"""Procedural scenes for the demo and the benchmarks: geometry, texture and a renderer.
 
-The scene is a room (floor and four walls) holding boxes, spheres, a cylinder and a
-free-standing panel, all carrying a solid (3D) procedural noise texture so that SIFT
-finds many features that are stable across views. It is rendered with Open3D ray
-casting from a ring (``"default"``) or an arc (``"tiny"``) of pinhole cameras to RGB
-images and ground-truth z-depth, and pycolmap runs SIFT extraction, exhaustive
-matching and incremental mapping on the images with the (known, fixed) PINHOLE
-intrinsics, so the SfM model's views have exactly the ground-truth pixel grid.
-
-Frames and units
-----------------
-* World / GT frame: z up, units are metres ("GT units"). The SfM model has its own,
-  arbitrary similarity frame ("SfM units"); :mod:`sfm_densify.evaluate` fits a Sim3
-  between the two from the camera centres.
-* Cameras follow COLMAP: x right, y down, z forward; ``cam_from_world`` is a 3x4
-  ``[R | t]`` with ``X_cam = R @ X_world + t``; pixel ``(col, row)`` has its centre at
-  continuous image coordinates ``(col + 0.5, row + 0.5)``.
-* Depth is z-depth (distance along the optical axis), float32, 0 = no surface.
-
-Layout written by :func:`build_example`::
-
-    OUT/images/<name>.png       rendered RGB images
-    OUT/sparse/0/               COLMAP binary model (cameras.bin, images.bin, points3D.bin)
-    OUT/gt/<name>.npy           GT z-depth, float32 (H, W), metres, 0 = miss
-    OUT/gt/cameras.json         per image: K (3x3), cam_from_world (3x4, GT frame), size
-    OUT/gt/mesh.ply             GT mesh (GT frame, metres, vertex colours)
-    OUT/database.db             the COLMAP feature database (kept for inspection)
+Everything is offline and deterministic: a scene is a fixed function of its seed, and
+rendering is Open3D ray casting. The world frame is z up, in metres ("GT units");
+cameras follow COLMAP (x right, y down, z forward, ``cam_from_world`` a 3x4 ``[R | t]``,
+pixel centres at +0.5); depth is z-depth, float32, 0 = no surface.
 """
 
 from __future__ import annotations
 
-import json
-import logging
-import shutil
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import numpy as np
 
-logger = logging.getLogger(__name__)
-
-__all__ = [
-    "ExampleScene",
-    "PRESETS",
-    "Preset",
-    "Renderer",
-    "build_example",
-    "camera_poses",
-    "intrinsics",
-    "look_at",
-    "procedural_scene",
-    "render_depth",
-    "run_example",
-    "solid_noise",
-]
-
-
-# --------------------------------------------------------------------------- presets
-
-
-@dataclass(frozen=True)
-class Preset:
-    """Rendering and capture settings of an example.
-
-    Attributes
-    ----------
-    n_views : number of rendered images.
-    width, height : image size in pixels.
-    focal_factor : focal length in pixels divided by ``width`` (fx = fy).
-    arc_deg : angular span of the camera positions around the scene centre, degrees
-        (360 = full ring, the views are then evenly spaced without a duplicate).
-    radius : distance of the cameras from the scene's vertical axis, metres.
-    height_m : mean camera height above the floor, metres.
-    supersample : RGB anti-aliasing, rays per pixel along each axis.
-    min_registered_fraction : SfM must register at least this share of the images.
-    """
-
-    n_views: int
-    width: int
-    height: int
-    focal_factor: float = 0.85
-    arc_deg: float = 360.0
-    radius: float = 3.2
-    height_m: float = 1.5
-    supersample: int = 2
-    min_registered_fraction: float = 0.8
-
-
-PRESETS: dict[str, Preset] = {
-    "default": Preset(n_views=24, width=640, height=480, arc_deg=360.0),
-    "tiny": Preset(n_views=8, width=320, height=240, arc_deg=70.0, radius=3.0),
-}
+__all__ = ["Renderer", "look_at", "procedural_scene", "render_depth", "shade", "solid_noise"]
 
 
 # --------------------------------------------------------------------------- texture
@@ -244,7 +163,7 @@ def procedural_scene(seed: int = 0, *, room_half: float = 4.5, wall_height: floa
     open3d.geometry.TriangleMesh in the world (GT) frame, metres, with per-vertex base
     colours (the renderer multiplies them by :func:`solid_noise` texture and light).
     Objects stay within about 1.8 m of the vertical axis so that the camera ring of the
-    presets sees them from outside.
+    example sees them from outside.
     """
     import open3d as o3d
 
@@ -306,15 +225,6 @@ def procedural_scene(seed: int = 0, *, room_half: float = 4.5, wall_height: floa
     return mesh
 
 
-# --------------------------------------------------------------------------- cameras
-
-
-def intrinsics(preset: Preset | str) -> np.ndarray:
-    """(3, 3) pinhole K of a preset (pixels; principal point at the image centre)."""
-    p = PRESETS[preset] if isinstance(preset, str) else preset
-    f = p.focal_factor * p.width
-    return np.array([[f, 0, p.width / 2.0], [0, f, p.height / 2.0], [0, 0, 1.0]])
-
 
 def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """(3, 4) cam_from_world of a camera at ``center`` looking at ``target`` (world frame).
@@ -332,27 +242,6 @@ def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.nd
     R = np.stack([r, d, f])
     return np.concatenate([R, (-R @ center)[:, None]], 1)
 
-
-def camera_poses(preset: Preset | str, seed: int = 0) -> list[np.ndarray]:
-    """Cam_from_world (3, 4) poses of a preset, GT frame, deterministic in ``seed``.
-
-    Cameras lie on an arc of radius ``preset.radius`` around the z axis, with a small
-    height wobble (so the centres are not coplanar), looking at points near the axis.
-    """
-    p = PRESETS[preset] if isinstance(preset, str) else preset
-    rng = np.random.default_rng(seed + 1000)
-    n = p.n_views
-    if p.arc_deg >= 360.0:
-        ang = np.deg2rad(np.arange(n) * 360.0 / n)
-    else:
-        ang = np.deg2rad(np.linspace(-p.arc_deg / 2, p.arc_deg / 2, n)) - np.pi / 2
-    poses = []
-    for k, t in enumerate(ang):
-        c = np.array([p.radius * np.cos(t), p.radius * np.sin(t),
-                      p.height_m + 0.2 * np.sin(2.7 * k + 0.3)])
-        target = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.5, 0.8)])
-        poses.append(look_at(c, target))
-    return poses
 
 
 # --------------------------------------------------------------------------- rendering
@@ -477,233 +366,3 @@ def render_depth(mesh_or_scene, K: np.ndarray, cam_from_world: np.ndarray, width
     r = mesh_or_scene if isinstance(mesh_or_scene, Renderer) else Renderer(mesh_or_scene)
     return r.render(K, cam_from_world, width, height, supersample=supersample)
 
-
-# --------------------------------------------------------------------------- the example
-
-
-@dataclass
-class ExampleScene:
-    """Paths of a built example, with helpers to load its ground truth.
-
-    Attributes
-    ----------
-    root : the example folder. sparse_dir : ``root/sparse/0`` (COLMAP binary model,
-    SfM frame and units). image_dir : ``root/images``. gt_dir : ``root/gt``.
-    gt_mesh : ``root/gt/mesh.ply`` (GT frame, metres).
-    """
-
-    root: Path
-    sparse_dir: Path
-    image_dir: Path
-    gt_dir: Path
-    gt_mesh: Path
-    preset: str = "default"
-    seed: int = 0
-    stats: dict = field(default_factory=dict)
-
-    @classmethod
-    def at(cls, root) -> "ExampleScene":
-        """The example in ``root`` (raises FileNotFoundError if it is incomplete)."""
-        root = Path(root)
-        sc = cls(root=root, sparse_dir=root / "sparse" / "0", image_dir=root / "images",
-                 gt_dir=root / "gt", gt_mesh=root / "gt" / "mesh.ply")
-        missing = [p for p in (sc.sparse_dir / "images.bin", sc.gt_dir / "cameras.json",
-                               sc.gt_mesh, sc.image_dir) if not p.exists()]
-        if missing:
-            raise FileNotFoundError(f"{root} is not a complete example: missing {missing[0]}")
-        meta = json.loads((sc.gt_dir / "cameras.json").read_text())
-        sc.preset, sc.seed = meta.get("preset", "default"), meta.get("seed", 0)
-        sc.stats = meta.get("stats", {})
-        return sc
-
-    def gt_cameras(self) -> dict[str, dict]:
-        """Per image name: ``K`` (3, 3), ``cam_from_world`` (3, 4, GT frame), ``width``, ``height``."""
-        meta = json.loads((self.gt_dir / "cameras.json").read_text())
-        return {name: dict(K=np.array(v["K"]), cam_from_world=np.array(v["cam_from_world"]),
-                           width=int(v["width"]), height=int(v["height"]))
-                for name, v in meta["images"].items()}
-
-    def image_names(self) -> list[str]:
-        return sorted(self.gt_cameras())
-
-    def gt_depth(self, name: str) -> np.ndarray:
-        """(H, W) float32 GT z-depth of image ``name``, metres, 0 = miss."""
-        return np.load(self.gt_dir / f"{name}.npy")
-
-    def load_mesh(self):
-        """The GT mesh as an open3d.geometry.TriangleMesh (GT frame, metres)."""
-        import open3d as o3d
-
-        return o3d.io.read_triangle_mesh(str(self.gt_mesh))
-
-    def load_reconstruction(self):
-        import pycolmap
-
-        return pycolmap.Reconstruction(str(self.sparse_dir))
-
-
-def _run_sfm(db: Path, image_dir: Path, names: list[str], K: np.ndarray, out: Path,
-             num_threads: int, seed: int) -> "pycolmap.Reconstruction":
-    """SIFT + exhaustive matching + incremental mapping with fixed PINHOLE intrinsics."""
-    import pycolmap
-
-    # COLMAP's own log is very chatty; keep it to warnings unless we log at DEBUG
-    old_level = pycolmap.logging.minloglevel
-    if not logger.isEnabledFor(logging.DEBUG):
-        pycolmap.logging.minloglevel = 1
-    try:
-        return _run_sfm_quiet(db, image_dir, names, K, out, num_threads, seed)
-    finally:
-        pycolmap.logging.minloglevel = old_level
-
-
-def _run_sfm_quiet(db, image_dir, names, K, out, num_threads, seed):
-    import pycolmap
-
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = ",".join(f"{x:.10g}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    extract = pycolmap.FeatureExtractionOptions()
-    extract.num_threads = num_threads
-    extract.use_gpu = False
-    extract.sift.max_num_features = 4096
-    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extract,
-                              device=pycolmap.Device.cpu)
-    match = pycolmap.FeatureMatchingOptions()
-    match.num_threads = num_threads
-    match.use_gpu = False
-    pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = num_threads
-    opts.random_seed = seed
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.multiple_models = False
-    recs = pycolmap.incremental_mapping(db, image_dir, out, options=opts)
-    if not recs:
-        raise RuntimeError(f"SfM failed: incremental mapping reconstructed nothing from {len(names)} "
-                           f"images in {image_dir} (too few matches?)")
-    return max(recs.values(), key=lambda r: r.num_reg_images())
-
-
-def build_example(out_dir, *, preset: str = "default", seed: int = 0, overwrite: bool = False,
-                  num_threads: int = 2) -> ExampleScene:
-    """Render the procedural scene and run a real pycolmap SfM on the images.
-
-    Parameters
-    ----------
-    out_dir : folder to write (see the module docstring for the layout). An existing
-        complete example with the same preset and seed is reused unless ``overwrite``.
-    preset : ``"default"`` (24 views, 640x480, full ring) or ``"tiny"`` (8 views,
-        320x240, 70 degree arc; about 15 s on 2 cores).
-    seed : scene layout and camera jitter; the images are a deterministic function of
-        (preset, seed).
-    num_threads : threads for feature extraction, matching and mapping.
-
-    Returns
-    -------
-    ExampleScene
-
-    Raises
-    ------
-    RuntimeError if SfM registers fewer than ``preset.min_registered_fraction`` of the
-    images (the message names the counts and the folder).
-    """
-    import pycolmap
-
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    p = PRESETS[preset]
-    root = Path(out_dir)
-    if root.exists() and not overwrite:
-        try:
-            sc = ExampleScene.at(root)
-            if sc.preset == preset and sc.seed == seed:
-                logger.info("reusing the example in %s", root)
-                return sc
-            raise FileExistsError(f"{root} holds an example with preset={sc.preset!r}, seed={sc.seed}; "
-                                  "pass overwrite=True to rebuild it")
-        except FileNotFoundError:
-            pass  # incomplete: rebuild below
-    t0 = time.perf_counter()
-    for sub in ("images", "sparse", "gt", "database.db", "_mapper"):
-        q = root / sub
-        if q.is_dir():
-            shutil.rmtree(q)
-        elif q.exists():
-            q.unlink()
-    image_dir, gt_dir = root / "images", root / "gt"
-    image_dir.mkdir(parents=True)
-    gt_dir.mkdir(parents=True)
-
-    import cv2
-    import open3d as o3d
-
-    mesh = procedural_scene(seed)
-    renderer = Renderer(mesh)
-    K = intrinsics(p)
-    poses = camera_poses(p, seed)
-    meta = dict(preset=preset, seed=seed, units="metres (GT frame, z up)",
-                depth="z-depth float32, 0 = miss", images={})
-    names = []
-    for k, P in enumerate(poses):
-        name = f"view_{k:03d}.png"
-        rgb, depth = renderer.render(K, P, p.width, p.height, supersample=p.supersample)
-        if not cv2.imwrite(str(image_dir / name), rgb[..., ::-1]):
-            raise OSError(f"could not write {image_dir / name}")
-        np.save(gt_dir / f"{name}.npy", depth)
-        meta["images"][name] = dict(K=K.tolist(), cam_from_world=P.tolist(),
-                                    width=p.width, height=p.height)
-        names.append(name)
-    o3d.io.write_triangle_mesh(str(gt_dir / "mesh.ply"), mesh)
-    t_render = time.perf_counter() - t0
-    logger.info("rendered %d views of %dx%d in %.1f s", len(names), p.width, p.height, t_render)
-
-    db = root / "database.db"
-    mapper_dir = root / "_mapper"
-    mapper_dir.mkdir()
-    rec = _run_sfm(db, image_dir, names, K, mapper_dir, num_threads, seed)
-    n_reg = rec.num_reg_images()
-    need = int(np.ceil(p.min_registered_fraction * len(names)))
-    if n_reg < need:
-        raise RuntimeError(f"SfM registered only {n_reg} of {len(names)} rendered images in {image_dir} "
-                           f"(need {need}); the example scene is not reconstructible with these settings")
-    sparse_dir = root / "sparse" / "0"
-    sparse_dir.mkdir(parents=True)
-    rec.write_binary(str(sparse_dir))
-    shutil.rmtree(mapper_dir)
-    t_total = time.perf_counter() - t0
-    meta["stats"] = dict(registered=n_reg, images=len(names), points3D=rec.num_points3D(),
-                         mean_track_length=float(rec.compute_mean_track_length()),
-                         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
-                         render_s=round(t_render, 2), total_s=round(t_total, 2))
-    # cameras.json last: its presence marks a complete example
-    tmp = gt_dir / "cameras.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=1))
-    tmp.replace(gt_dir / "cameras.json")
-    logger.info("example in %s: %s", root, meta["stats"])
-    return ExampleScene(root=root, sparse_dir=sparse_dir, image_dir=image_dir, gt_dir=gt_dir,
-                        gt_mesh=gt_dir / "mesh.ply", preset=preset, seed=seed, stats=meta["stats"])
-
-
-def run_example(out_dir, *, preset: str = "default", seed: int = 0, evaluate: bool = True,
-                **densify_options):
-    """Build the example in ``out_dir`` (reused if present) and densify it.
-
-    The densified output goes to ``out_dir/dense``. Returns ``(scene, result, metrics)``
-    where ``metrics`` is :func:`sfm_densify.evaluate.evaluate_output`'s dict (or None
-    if ``evaluate`` is False); it is also written to ``out_dir/dense/evaluation.json``.
-    """
-    from . import densify
-
-    scene = build_example(out_dir, preset=preset, seed=seed)
-    result = densify(scene.sparse_dir, scene.image_dir, Path(out_dir) / "dense", **densify_options)
-    metrics = None
-    if evaluate:
-        from .evaluate import evaluate_output
-
-        metrics = evaluate_output(scene, Path(result.out_dir))
-        (Path(result.out_dir) / "evaluation.json").write_text(json.dumps(metrics, indent=1))
-    return scene, result, metrics

@@ -1,6 +1,6 @@
 """Evaluation of a densify output against the embedded example's ground truth.
 
-Protocol (issue 2, "Must show"):
+Protocol:
 
 * **Frame alignment**: a Sim3 ``X_gt = s * R @ X_sfm + t`` fitted (Umeyama) from the
   SfM camera centres to the ground-truth ones. Depth in SfM units times ``s`` is depth
@@ -8,7 +8,7 @@ Protocol (issue 2, "Must show"):
 * **Depth**: per view, REL and delta1 over pixels where both ground truth and
   prediction exist, coverage = share of ground-truth pixels that got a prediction
   (:func:`sfm_densify.metrics.depth_metrics`); the table reports the mean over views.
-* **Reconstruction**: precision / recall / F-score (:func:`sfm_densify.metrics.fscore`)
+* **Reconstruction**: precision / recall / F-score (:func:`sfm_densify.metrics.fscores`)
   of a point set mapped into the GT frame against points sampled densely (uniformly
   by area) on the GT mesh and kept where at least one GT view sees them (the part of
   the surface that can be reconstructed at all), at 1% and 2% of the diagonal of the
@@ -17,7 +17,8 @@ Protocol (issue 2, "Must show"):
 Rows: the pipeline's ``OUT/fused.ply`` and depth maps; the SfM points alone (their
 3D points, and per view the sparse depth of its own observations); and a baseline of
 plain linear interpolation of each view's sparse depth (Delaunay, no extrapolation),
-fused with the same TSDF settings as the pipeline.
+fused by the pipeline's own fusion stage (:func:`sfm_densify.fuse_stage`) with the
+output's settings.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from .metrics import depth_metrics, fscores, umeyama_sim3
+from ..geometry import backproject_valid, camera_center, project, sample_at
+from ..metrics import depth_metrics, fscores, umeyama_sim3
 
 logger = logging.getLogger(__name__)
 
@@ -59,12 +61,6 @@ class Sim3:
         return dict(scale=self.scale, R=self.R.tolist(), t=self.t.tolist(), rms=self.rms, n=self.n)
 
 
-def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
-    """(3,) centre of a (3, 4) world->camera pose, in the world frame."""
-    P = np.asarray(cam_from_world, np.float64)
-    return -P[:, :3].T @ P[:, 3]
-
-
 def fit_sim3(sfm_poses: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray]) -> Sim3:
     """Sim3 from SfM camera centres to GT camera centres over the images both have.
 
@@ -82,25 +78,8 @@ def fit_sim3(sfm_poses: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray]) 
     return Sim3(s, R, t, rms, len(names))
 
 
-def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
-    """World points of the valid pixels of a z-depth map.
-
-    Parameters
-    ----------
-    depth : (H, W) z-depth, 0 / non-finite = none, in the pose's units.
-    K : (3, 3) pinhole intrinsics (COLMAP pixel convention, centres at +0.5).
-    cam_from_world : (3, 4) world->camera.
-
-    Returns
-    -------
-    (N, 3) float64 world-frame points.
-    """
-    depth = np.asarray(depth, np.float64)
-    rows, cols = np.nonzero(np.isfinite(depth) & (depth > 0))
-    z = depth[rows, cols]
-    xc = np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0] * z, (rows + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
-    P = np.asarray(cam_from_world, np.float64)
-    return (xc - P[:, 3]) @ P[:, :3]
+#: World points of the valid pixels of a z-depth map (the one implementation, in the core).
+backproject = backproject_valid
 
 
 # --------------------------------------------------------------------------- ground truth
@@ -149,19 +128,10 @@ def visible_mask(points: np.ndarray, cameras: Iterable[tuple[np.ndarray, np.ndar
     pts = np.asarray(points, np.float64)
     seen = np.zeros(len(pts), bool)
     for K, P, depth in cameras:
-        H, W = depth.shape
-        xc = pts @ P[:, :3].T + P[:, 3]
-        z = xc[:, 2]
-        front = z > 1e-9
-        u = np.full(len(pts), -1.0)
-        v = np.full(len(pts), -1.0)
-        u[front] = K[0, 0] * xc[front, 0] / z[front] + K[0, 2]
-        v[front] = K[1, 1] * xc[front, 1] / z[front] + K[1, 2]
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        idx = np.nonzero(inside)[0]
-        d = depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]
-        ok = (d > 0) & (np.abs(z[idx] - d) <= rel_tol * z[idx] + abs_tol)
-        seen[idx[ok]] = True
+        uv, z = project(pts, K, P)
+        d, inside = sample_at(depth, uv)
+        ok = inside & (z > 1e-9) & (d > 0) & (np.abs(z - d) <= rel_tol * z + abs_tol)
+        seen |= ok
     return seen
 
 
@@ -189,7 +159,7 @@ def ground_truth_points(scene, spacing: Optional[float] = None, seed: int = 0) -
 
     Parameters
     ----------
-    scene : :class:`sfm_densify.example.ExampleScene`.
+    scene : :class:`sfm_densify.demo.example.ExampleScene`.
     spacing : sample spacing in metres; default 1/5 of 1% of the GT mesh's
         bounding-box diagonal (so well below the tightest F-score threshold).
     """
@@ -224,7 +194,7 @@ def linear_interpolation(uv: np.ndarray, z: np.ndarray, height: int, width: int)
     -------
     (H, W) float32, evaluated at pixel centres inside the points' convex hull, 0 outside.
     """
-    from .priors import planar_interpolation
+    from ..priors import planar_interpolation
 
     vals = planar_interpolation(np.asarray(uv, np.float64), np.asarray(z, np.float64), height, width)
     ok = np.isfinite(vals) & (vals > 0)
@@ -234,7 +204,7 @@ def linear_interpolation(uv: np.ndarray, z: np.ndarray, height: int, width: int)
 
 
 def _sfm_views(sparse_dir):
-    from .scene import iter_views, read_reconstruction
+    from ..scene import iter_views, read_reconstruction
 
     rec = read_reconstruction(sparse_dir)
     views = [v for v, _, _ in iter_views(rec) if v is not None]
@@ -249,7 +219,7 @@ def sparse_and_linear_depths(sparse_dir) -> tuple[dict, dict, list]:
     sparse : name -> (H, W) float32 SfM units; linear : name -> (H, W) float32 SfM units;
     views : the :class:`sfm_densify.scene.View` list (SfM frame).
     """
-    from .sparse import sparse_depth_for_view
+    from ..sparse import sparse_depth_for_view
 
     rec, views = _sfm_views(sparse_dir)
     sparse, linear = {}, {}
@@ -260,119 +230,58 @@ def sparse_and_linear_depths(sparse_dir) -> tuple[dict, dict, list]:
     return sparse, linear, views
 
 
-def tsdf_from_depths(depths: dict[str, np.ndarray], views: list, sparse_dir, *,
-                     voxel_size: Optional[float] = None, device: str = "cpu"):
-    """TSDF-fuse depth maps with the pipeline's settings (:mod:`sfm_densify.fusion`).
-
-    Parameters
-    ----------
-    depths : image name -> (H, W) float32 z-depth, SfM units, 0 = none.
-    views : :class:`sfm_densify.scene.View` list (their K and cam_from_world, SfM frame).
-    sparse_dir : the model (its depth statistics pick voxel, truncation and depth_max
-        exactly as :func:`sfm_densify.densify` does).
-
-    Returns
-    -------
-    :class:`sfm_densify.fusion.TSDFFusion` (SfM frame); extract with ``.mesh(wt)``.
-    """
-    from .fusion import TSDFFusion, fusion_params_from_stats
-    from .scene import read_reconstruction, scene_depth_statistics
-
-    stats = scene_depth_statistics(read_reconstruction(sparse_dir))
-    params = fusion_params_from_stats(stats, voxel_size=voxel_size)
-    tsdf = TSDFFusion(params, device=device)
-    for v in views:
-        d = depths.get(v.name)
-        if d is None or not np.any(d > 0):
-            continue
-        tsdf.integrate(d, None, v.K, v.cam_from_world)
-    return tsdf
-
-
-def extract_points(tsdf, weight_threshold: float) -> np.ndarray:
-    """(N, 3) surface points (marching-cubes vertices, as the pipeline's ``fused.ply``).
-
-    Open3D keeps voxels whose accumulated weight is strictly *above* the threshold:
-    with one unit of weight per view, 0.5 keeps surfaces seen by >= 1 view, 1 by >= 2,
-    2 by >= 3.
-    """
-    return np.asarray(tsdf.mesh(weight_threshold=float(weight_threshold)).vertices, np.float64)
-
-
-def fuse_depths(depths: dict[str, np.ndarray], views: list, sparse_dir,
-                weight_thresholds: Iterable[float], **kw) -> dict[float, np.ndarray]:
-    """:func:`tsdf_from_depths` then :func:`extract_points` at each threshold (SfM frame)."""
-    tsdf = tsdf_from_depths(depths, views, sparse_dir, **kw)
-    return {float(wt): extract_points(tsdf, wt) for wt in weight_thresholds}
-
-
-def run_options(out_dir) -> dict:
-    """The densify options a finished output folder was made with (to fuse other depths alike).
-
-    Depth options come from ``OUT/run.json``'s signature, fusion options from
-    ``OUT/report.json`` (``totals.fusion``). Lengths stay in the run's units.
-    """
+def run_settings(out_dir) -> dict:
+    """The flat options a finished output folder was made with (``report.json["settings"]``)."""
     import json
 
-    out_dir = Path(out_dir)
-    sig = dict(json.loads((out_dir / "run.json").read_text())["signature"])
-    sig.pop("sparse_dir", None)
-    sig.pop("image_dir", None)
-    fusion = json.loads((out_dir / "report.json").read_text()).get("totals", {}).get("fusion", {})
-    for k in ("voxel_size", "depth_max", "weight_threshold", "consistency_views", "min_support",
-              "consistency_tol"):
-        if k in fusion:
-            sig[k] = fusion[k]
-    return sig
+    rep = json.loads((Path(out_dir) / "report.json").read_text())
+    if "settings" not in rep:
+        raise ValueError(f"{out_dir}/report.json has no settings: not a densify output of this version")
+    return dict(rep["settings"])
 
 
-def fuse_with_pipeline(depths: dict[str, np.ndarray], template_out, work_dir, sparse_dir, image_dir,
-                       **options) -> Path:
-    """Fuse arbitrary per-view depth maps exactly as :func:`sfm_densify.densify` fuses its own.
+def fuse_like_pipeline(depths: dict[str, np.ndarray], template_out, work_dir, **fusion_options) -> Path:
+    """Fuse arbitrary per-view depth maps exactly as the pipeline fused its own.
 
-    A copy of a finished run (``template_out``) gets its ``depth/<name>.npy`` replaced by
-    ``depths`` and is resumed: densify reuses every finished view and runs only its
-    fusion (multi-view consistency filter, TSDF, extraction) on them. Whatever the
-    pipeline's fusion does, the baseline gets the same.
+    ``work_dir`` is made a depth folder: ``depths`` as ``depth/<name>.npy`` beside copies
+    of the template run's ``cameras.json``, ``scene_stats.json`` and ``run.json`` (for
+    the image folder); then :func:`sfm_densify.fuse_stage` fuses it with the template's
+    settings, overridden by ``fusion_options``.
 
     Parameters
     ----------
-    depths : image name -> (H, W) float32 z-depth in the run's units, 0 = none; one
-        for every view the template has.
-    template_out : a finished densify output of the same ``sparse_dir`` / ``image_dir``.
-    work_dir : folder to (re)create for the copy; its ``fused.ply`` is the result.
-    **options : densify options; default :func:`run_options` of the template (the
-        depth options must match the template's for the resume to be accepted).
+    depths : image name -> (H, W) float32 z-depth in the run's units, 0 = none; one for
+        every view of the template's ``cameras.json``.
+    template_out : a finished densify output.
+    work_dir : folder to (re)create; its ``fused.ply`` is the result.
 
     Returns
     -------
     ``work_dir``.
     """
+    import json
     import shutil
 
-    from . import densify
+    from .. import fuse_stage
+    from ..config import DensifyConfig, FusionConfig, option_index
 
     template_out, work_dir = Path(template_out), Path(work_dir)
-    opts = run_options(template_out)
-    opts.update(options)
+    settings = run_settings(template_out)
+    fusion = {k: v for k, v in settings.items() if option_index().get(k) == "fusion"}
+    fusion.update(fusion_options)
     if work_dir.exists():
         shutil.rmtree(work_dir)
-    work_dir.mkdir(parents=True)
-    for f in ("run.json", "report.json"):
+    (work_dir / "depth").mkdir(parents=True)
+    for f in ("cameras.json", "scene_stats.json", "run.json"):
         shutil.copy2(template_out / f, work_dir / f)
-    src = template_out / "depth"
-    for npy in src.rglob("*.npy"):
-        name = npy.relative_to(src).as_posix()[: -len(".npy")]
+    for name in json.loads((template_out / "cameras.json").read_text()):
         if name not in depths:
             raise KeyError(f"no depth given for view {name} (of {template_out})")
         dst = work_dir / "depth" / f"{name}.npy"
         dst.parent.mkdir(parents=True, exist_ok=True)
         np.save(dst, np.asarray(depths[name], np.float32))
-    for f in src.rglob("*.json"):  # e.g. the PNG scale
-        dst = work_dir / "depth" / f.relative_to(src)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(f, dst)
-    densify(sparse_dir, image_dir, work_dir, progress=False, **opts)
+    cfg = DensifyConfig(fusion=FusionConfig(**fusion), device=settings.get("device", "auto"))
+    fuse_stage(cfg, work_dir, progress=False)
     return work_dir
 
 
@@ -406,13 +315,14 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
     return out
 
 
-def surface_parts(points_gt: np.ndarray, room_half: float = 4.5, tol: float = 0.01) -> np.ndarray:
+def surface_parts(points_gt: np.ndarray, room_half: float, tol: float = 0.01) -> np.ndarray:
     """Label GT points of the example's room: 0 = floor, 1 = walls, 2 = objects.
 
     Parameters
     ----------
     points_gt : (N, 3) GT frame, metres; ``room_half`` as in
-        :func:`sfm_densify.example.procedural_scene`; ``tol`` metres.
+        :func:`sfm_densify.demo.scenes.procedural_scene` (``ExampleScene.room_half``);
+        ``tol`` metres.
     """
     P = np.asarray(points_gt, np.float64)
     lab = np.full(len(P), 2, np.int64)
@@ -424,12 +334,12 @@ def surface_parts(points_gt: np.ndarray, room_half: float = 4.5, tol: float = 0.
 PART_NAMES = ("floor", "walls", "objects")
 
 
-def recall_by_part(points_gt: np.ndarray, gt: GroundTruth, fraction: float = 0.02) -> dict:
+def recall_by_part(points_gt: np.ndarray, gt: GroundTruth, room_half: float, fraction: float = 0.02) -> dict:
     """Recall at ``fraction`` of the GT diagonal on each part (floor / walls / objects)."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points_gt, np.float64).reshape(-1, 3)
-    lab = surface_parts(gt.points)
+    lab = surface_parts(gt.points, room_half)
     if len(pts) == 0:
         return {n: 0.0 for n in PART_NAMES}
     d = cKDTree(pts).query(gt.points, workers=-1)[0] < fraction * gt.diagonal
@@ -497,7 +407,7 @@ class Evaluator:
 
     Parameters
     ----------
-    scene : :class:`sfm_densify.example.ExampleScene`.
+    scene : :class:`sfm_densify.demo.example.ExampleScene`.
     """
 
     def __init__(self, scene, gt_spacing: Optional[float] = None):
@@ -511,8 +421,6 @@ class Evaluator:
         logger.info("Sim3 SfM->GT: scale %.5f, centre rms %.2e m over %d cameras",
                     self.sim3.scale, self.sim3.rms, self.sim3.n)
         self._baselines = None
-        self._linear_tsdf = None
-        self._linear_depth = None
 
     def header(self) -> dict:
         return dict(sim3=self.sim3.todict(), gt_diagonal_m=self.gt.diagonal,
@@ -538,53 +446,31 @@ class Evaluator:
         pts = np.array([p.xyz for p in self.rec.points3D.values()], np.float64)
         return self.row(sparse, pts)
 
-    def linear_rows(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
-        """Linear-interpolation baseline fused once, extracted at each threshold."""
-        _, linear = self.baselines()
-        weight_thresholds = list(weight_thresholds)
-        if self._linear_tsdf is None:
-            self._linear_tsdf = tsdf_from_depths(linear, self.views, self.scene.sparse_dir)
-            self._linear_depth = depth_scores(linear, self.scene, self.sim3)
-        dep = self._linear_depth
-        out = {}
-        for wt in weight_thresholds:
-            pts = extract_points(self._linear_tsdf, wt)
-            out[float(wt)] = dict(rel=dep["rel"], delta1=dep["delta1"], coverage=dep["coverage"],
-                                  **reconstruction_scores(self.sim3.apply(pts), self.gt))
-        return out
-
-    def linear_points(self, weight_threshold: float) -> np.ndarray:
-        """(N, 3) fused linear-interpolation baseline, GT frame."""
-        if self._linear_tsdf is None:
-            self.linear_rows([])
-        return self.sim3.apply(extract_points(self._linear_tsdf, weight_threshold))
-
     def sfm_points(self) -> np.ndarray:
         """(N, 3) SfM points, GT frame."""
         return self.sim3.apply(np.array([p.xyz for p in self.rec.points3D.values()], np.float64))
 
-    def pipeline_fusion_scores(self, depths: dict[str, np.ndarray], template_out, work_dir,
-                               weight_thresholds: Iterable[float], **options) -> dict[float, dict]:
-        """Reconstruction scores of ``depths`` (SfM units) fused by the pipeline itself
-        (:func:`fuse_with_pipeline`), once per extraction threshold."""
+    def fused_scores(self, depths: dict[str, np.ndarray], template_out, work_dir,
+                     weight_thresholds: Iterable[float], **fusion_options) -> dict[float, dict]:
+        """Reconstruction scores of ``depths`` (SfM units) fused by the pipeline's fusion stage
+        (:func:`fuse_like_pipeline`) with the template run's settings, once per extraction
+        threshold. An empty fusion scores 0."""
+        from ..errors import EmptyResultError
+
         out = {}
         for wt in weight_thresholds:
-            fuse_with_pipeline(depths, template_out, work_dir, self.scene.sparse_dir,
-                               self.scene.image_dir, weight_threshold=float(wt), **options)
-            out[float(wt)] = reconstruction_scores(self.sim3.apply(load_points(Path(work_dir) / "fused.ply")),
-                                                   self.gt)
+            try:
+                fuse_like_pipeline(depths, template_out, work_dir, weight_threshold=float(wt), **fusion_options)
+                pts = load_points(Path(work_dir) / "fused.ply")
+            except EmptyResultError:
+                pts = np.zeros((0, 3))
+            out[float(wt)] = reconstruction_scores(self.sim3.apply(pts), self.gt)
         return out
 
     def gt_depths_sfm_units(self) -> dict[str, np.ndarray]:
         """Ground-truth depth divided by the Sim3 scale (SfM units), per image name."""
         return {n: (self.scene.gt_depth(n) / self.sim3.scale).astype(np.float32)
                 for n in self.scene.image_names()}
-
-    def oracle_sweep(self, weight_thresholds: Iterable[float]) -> dict[float, dict]:
-        """Ground-truth depth (divided by the Sim3 scale) fused at the SfM poses: the ceiling
-        of TSDF fusion at each extraction threshold, with perfect per-view depth."""
-        fused = fuse_depths(self.gt_depths_sfm_units(), self.views, self.scene.sparse_dir, weight_thresholds)
-        return {wt: reconstruction_scores(self.sim3.apply(p), self.gt) for wt, p in fused.items()}
 
     def output_row(self, out_dir) -> dict:
         """Scores of a densify output folder (its depth maps and ``fused.ply``)."""
@@ -595,26 +481,18 @@ class Evaluator:
         pts = load_points(out_dir / "fused.ply") if (out_dir / "fused.ply").exists() else np.zeros((0, 3))
         return self.row(depths, pts)
 
-    def output_sweep(self, out_dir, weight_thresholds: Iterable[float]) -> dict[float, dict]:
-        """Re-fuse an output's depth maps at several extraction thresholds (depth scores are shared)."""
-        depths = load_output_depths(out_dir, self.scene.image_names())
-        fused = fuse_depths(depths, self.views, self.scene.sparse_dir, weight_thresholds)
-        return {wt: reconstruction_scores(self.sim3.apply(p), self.gt) for wt, p in fused.items()}
 
-
-def evaluate_output(scene, out_dir, *, weight_threshold: Optional[float] = None,
-                    per_view: bool = False) -> dict:
+def evaluate_output(scene, out_dir, *, per_view: bool = False) -> dict:
     """Full table for a densify output folder against an example's GT.
 
     Parameters
     ----------
-    scene : :class:`sfm_densify.example.ExampleScene`.
+    scene : :class:`sfm_densify.demo.example.ExampleScene`.
     out_dir : the densify output (``depth/<name>.npy`` in SfM units, ``fused.ply``).
-    weight_threshold : TSDF extraction threshold for the linear-interpolation baseline;
-        default: the one the output's ``report.json`` says it used (else 2.0). The
-        baseline is fused by the pipeline's own fusion (:func:`fuse_with_pipeline`),
-        or by plain TSDF fusion if that fails (``linear_fusion`` in the result says which).
     per_view : keep the per-view depth metrics in the result.
+
+    The linear-interpolation baseline is fused by the pipeline's fusion stage with the
+    output's own settings (:func:`fuse_like_pipeline`).
 
     Returns
     -------
@@ -622,35 +500,21 @@ def evaluate_output(scene, out_dir, *, weight_threshold: Optional[float] = None,
     ``pipeline``, ``linear``, ``sfm_points`` each with ``rel``, ``delta1``,
     ``coverage``, ``n_points`` and ``"1%"`` / ``"2%"`` precision / recall / fscore.
     """
-    import json
+    import tempfile
 
     out_dir = Path(out_dir)
-    if weight_threshold is None:
-        weight_threshold = 2.0
-        rp = out_dir / "report.json"
-        if rp.exists():
-            rep = json.loads(rp.read_text())
-            weight_threshold = rep.get("totals", {}).get("fusion", {}).get("weight_threshold", 2.0)
+    weight_threshold = float(run_settings(out_dir)["weight_threshold"])
     ev = Evaluator(scene)
-    linear = ev.linear_rows([weight_threshold])[float(weight_threshold)]
-    linear_fusion = "pipeline"
-    try:
-        import tempfile
-
-        _, lin_depth = ev.baselines()
-        with tempfile.TemporaryDirectory(prefix="linear_") as tmp:
-            sc = ev.pipeline_fusion_scores(lin_depth, out_dir, Path(tmp) / "linear", [weight_threshold])
-        linear.update(sc[float(weight_threshold)])
-    except Exception as exc:  # an older/newer output layout: fall back to plain TSDF fusion
-        logger.warning("fusing the linear baseline like the pipeline failed (%s); "
-                       "using plain TSDF fusion for it", exc)
-        linear_fusion = "plain TSDF"
+    _, lin_depth = ev.baselines()
+    lin = depth_scores(lin_depth, scene, ev.sim3)
+    with tempfile.TemporaryDirectory(prefix="linear_") as tmp:
+        fused = ev.fused_scores(lin_depth, out_dir, Path(tmp) / "linear", [weight_threshold])[weight_threshold]
+    linear = dict(rel=lin["rel"], delta1=lin["delta1"], coverage=lin["coverage"], **fused)
     rows = dict(pipeline=ev.output_row(out_dir), linear=linear, sfm_points=ev.sfm_row())
     if not per_view:
         for r in rows.values():
             r.pop("per_view", None)
-    return dict(**ev.header(), weight_threshold=float(weight_threshold), linear_fusion=linear_fusion,
-                rows=rows)
+    return dict(**ev.header(), weight_threshold=weight_threshold, rows=rows)
 
 
 def format_table(rows: dict[str, dict]) -> str:

@@ -1,0 +1,370 @@
+"""Every option of sfm-densify, in one place: type, default, unit, help and valid range.
+
+A run is described by a :class:`DensifyConfig`, made of a :class:`DepthConfig` (what
+changes the per-view depth maps; its fields form the resume signature) and a
+:class:`FusionConfig` (how the depth maps are fused). The command line generates its
+options from these dataclasses (``sfm_densify_cli.options``), so no option is spelled
+twice, and a run's ``OUT/run.json`` records the depth part.
+
+Named presets, in the manner of hloc's ``confs``::
+
+    cfg = DensifyConfig.from_preset("default", lam=2.0, voxel_size=0.01)
+
+Options are addressed by their flat field name (``lam``, ``voxel_size``), which is
+unique across the parts; unknown names and out-of-range values raise
+:class:`~sfm_densify.errors.ConfigError` naming the option.
+
+Units: "output units" are SfM units, or metres when ``scale`` (metres per SfM unit) is
+given; pixels are those of the undistorted views.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import numbers
+import os
+import re
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Optional, Union
+
+from .errors import ConfigError
+
+PRIOR_ENV = "SFM_DENSIFY_PRIOR_MODEL"
+REFINER_ENV = "SFM_DENSIFY_REFINER_MODEL"
+
+#: Prior names that need no model file.
+BUILTIN_PRIORS = ("planar",)
+#: Refiner names that need no model file.
+BUILTIN_REFINERS = ("none",)
+
+
+def option(default: Any, help: str, *, unit: Optional[str] = None, choices: Optional[tuple] = None,
+           minimum: Optional[float] = None, maximum: Optional[float] = None,
+           min_exclusive: bool = False, max_exclusive: bool = False, special: tuple = (),
+           flag: Optional[str] = None, hidden_aliases: tuple = (), metavar: Optional[str] = None,
+           signature: bool = True, cli: bool = True):
+    """A config field with the metadata that validation and the CLI read.
+
+    Parameters
+    ----------
+    default : the field's default (the ``default`` preset may override it).
+    help : one sentence for ``--help``; the unit is appended.
+    unit : unit of the value (e.g. "pixels", "output units").
+    choices : allowed string values.
+    minimum, maximum : numeric range; ``min_exclusive`` / ``max_exclusive`` make it open.
+    special : values allowed besides the range (e.g. -1 meaning "native").
+    flag : for booleans, the CLI switch pair, e.g. ``"--mesh/--no-mesh"``.
+    hidden_aliases : further CLI spellings, accepted but not shown.
+    signature : whether the field enters the resume signature (depth options).
+    cli : whether the CLI exposes it.
+    """
+    return field(default=default, metadata=dict(
+        help=help, unit=unit, choices=choices, minimum=minimum, maximum=maximum,
+        min_exclusive=min_exclusive, max_exclusive=max_exclusive, special=tuple(special), flag=flag,
+        hidden_aliases=tuple(hidden_aliases), metavar=metavar, signature=signature, cli=cli))
+
+
+def cli_flag(name: str) -> str:
+    """The command-line spelling of a field name (``voxel_size`` -> ``--voxel-size``)."""
+    return "--" + name.replace("_", "-")
+
+
+def _describe_range(meta: dict) -> str:
+    lo, hi = meta["minimum"], meta["maximum"]
+    parts = []
+    if lo is not None:
+        parts.append(f"{'>' if meta['min_exclusive'] else '>='} {lo:g}")
+    if hi is not None:
+        parts.append(f"{'<' if meta['max_exclusive'] else '<='} {hi:g}")
+    text = " and ".join(parts)
+    if meta["special"]:
+        text += " (or " + ", ".join(repr(s) for s in meta["special"]) + ")"
+    return text
+
+
+def _check_field(section: str, f: dataclasses.Field, value: Any) -> Any:
+    """Validate (and normalise) one field's value; raises ConfigError naming the option."""
+    meta = f.metadata
+    name = f"{f.name} ({cli_flag(f.name)})"
+    optional = "Optional" in str(f.type) or "None" in str(f.type)
+    if value is None:
+        if optional:
+            return None
+        raise ConfigError(f"option {name} must be given (got None)")
+    kind = str(f.type)
+    if kind.startswith("bool"):
+        if not isinstance(value, bool):
+            raise ConfigError(f"option {name} must be true or false, got {value!r}")
+        return value
+    if "int" in kind and "Union" not in kind and "float" not in kind:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) and not (
+                isinstance(value, numbers.Real) and float(value).is_integer()):
+            raise ConfigError(f"option {name} must be an integer, got {value!r}")
+        value = int(value)
+    elif "float" in kind:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ConfigError(f"option {name} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"option {name} must be a finite number, got {value!r}")
+    if meta["choices"] is not None and isinstance(value, str) and value not in meta["choices"]:
+        raise ConfigError(f"option {name} must be one of {', '.join(meta['choices'])}, got {value!r}")
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value not in meta["special"]:
+        lo, hi = meta["minimum"], meta["maximum"]
+        bad = (lo is not None and (value <= lo if meta["min_exclusive"] else value < lo)) or \
+              (hi is not None and (value >= hi if meta["max_exclusive"] else value > hi))
+        if bad:
+            unit = f" {meta['unit']}" if meta["unit"] else ""
+            raise ConfigError(f"option {name} must be {_describe_range(meta)}{unit}, got {value!r}")
+    return value
+
+
+class _Section:
+    """Validation shared by the config dataclasses (frozen; checked on construction)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.metadata.get("help") is None:
+                continue
+            object.__setattr__(self, f.name, _check_field(type(self).__name__, f, getattr(self, f.name)))
+
+
+def _model_spec_ok(value: Any, what: str, builtins: tuple) -> None:
+    if value is None or isinstance(value, (str, os.PathLike)):
+        if isinstance(value, str) and value.strip() == "":
+            raise ConfigError(f"option {what} is empty: give a name ({', '.join(builtins)}) or a file path")
+        return
+    method = "predict" if what.startswith("prior") else "refine"
+    if not (hasattr(value, method) and hasattr(value, "name")):
+        raise ConfigError(f"option {what} must be a name, a file path or an object with .name and "
+                          f".{method}(), got {type(value).__name__}")
+
+
+@dataclass(frozen=True)
+class DepthConfig(_Section):
+    """Options that change the per-view depth maps (they form the resume signature)."""
+
+    prior: Union[str, Path, Any, None] = option(
+        None, "Relative-depth prior: 'planar' (embedded piecewise-planar completion of the SfM depth, no "
+              "model file), or a Depth Anything V2 / MoGe ONNX file path or a model name in the cache "
+              f"folder. Not given: ${PRIOR_ENV} if set, else 'planar'.",
+        metavar="NAME|PATH", hidden_aliases=("--prior-model",))
+    prior_sha256: Optional[str] = option(
+        None, "Expected sha256 of the prior model file, checked before it is opened.", metavar="HEX")
+    refiner: Union[str, Path, Any, None] = option(
+        None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), or an LDCM "
+              "point-map ONNX file path or model name in the cache folder. Not given: "
+              f"${REFINER_ENV} if set, else 'none'.",
+        metavar="NAME|PATH", hidden_aliases=("--refiner-model",))
+    refiner_sha256: Optional[str] = option(
+        None, "Expected sha256 of the refiner model file, checked before it is opened.", metavar="HEX")
+    alignment: str = option(
+        "poisson", "How the prior is fitted to the SfM depth: Poisson gradient-domain alignment in log "
+                   "depth (LDCM eqs. 1-4), a global scale and shift (eq. 2), or local weighted linear "
+                   "regression.", choices=("poisson", "global", "lwlr"))
+    lam: float = option(
+        1.0, "Poisson data-term weight of one SfM point, relative to one pixel's gradient term.",
+        unit="dimensionless", minimum=0.0, min_exclusive=True)
+    holdout_fraction: float = option(
+        0.0, "Share of SfM tracks withheld from the input and scored at every image that observed them "
+             "(REL and delta1 in the report).", unit="fraction 0-1", minimum=0.0, maximum=1.0,
+        max_exclusive=True)
+    holdout_seed: int = option(0, "Seed of the holdout split.", minimum=0)
+    min_points: int = option(
+        3, "Views with fewer SfM points than this are skipped and reported.", unit="points", minimum=1)
+    max_image_size: int = option(
+        -1, "Longest side of the undistorted views; -1 keeps the native resolution.", unit="pixels",
+        minimum=16, special=(-1,))
+    scale: Optional[float] = option(
+        None, "Metres per SfM unit. Given: every output length (depth, poses, clouds, voxel size) is in "
+              "metres. Not given: outputs are in SfM units.", unit="metres per SfM unit", minimum=0.0,
+        min_exclusive=True, metavar="M_PER_UNIT")
+    max_views: Optional[int] = option(
+        None, "Densify only the first N views (by image name), for quick trials.", unit="views",
+        minimum=1, signature=False, metavar="N")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _model_spec_ok(self.prior, "prior (--prior)", BUILTIN_PRIORS)
+        for name in ("prior_sha256", "refiner_sha256"):
+            v = getattr(self, name)
+            if v is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", str(v).strip()):
+                raise ConfigError(f"option {name} ({cli_flag(name)}) must be 64 hex digits, got {v!r}")
+        _model_spec_ok(self.refiner, "refiner (--refiner)", BUILTIN_REFINERS)
+
+    @property
+    def units(self) -> str:
+        """"metres" with a scale, else "SfM units"."""
+        return "SfM units" if self.scale is None else "metres"
+
+    @property
+    def scale_factor(self) -> float:
+        """Output units per SfM unit (1 without a scale)."""
+        return 1.0 if self.scale is None else float(self.scale)
+
+
+@dataclass(frozen=True)
+class FusionConfig(_Section):
+    """Options of the TSDF fusion of the depth maps (they do not change the depth maps)."""
+
+    voxel_size: Optional[float] = option(
+        None, "TSDF voxel edge. Not given: the footprint of 2 pixels at the median SfM depth.",
+        unit="output units (SfM units, or metres with --scale)", minimum=0.0, min_exclusive=True)
+    depth_max: Optional[float] = option(
+        None, "Depths beyond this are not fused. Not given: 1.5 x the 98th percentile of SfM depths.",
+        unit="output units", minimum=0.0, min_exclusive=True)
+    weight_threshold: float = option(
+        1.0, "TSDF extraction threshold: a surface is kept where its accumulated weight (the number of "
+             "views that saw it) is strictly above this; 1 keeps surfaces seen by 2 or more views.",
+        unit="views", minimum=0.0)
+    consistency_views: int = option(
+        4, "Each view's depth is checked against this many neighbouring views (those sharing the most "
+           "SfM points); 0 turns the check off.", unit="views", minimum=0, maximum=64)
+    min_support: int = option(
+        0, "Only pixels whose depth this many neighbours agree with are fused (0 fuses every pixel); "
+           "the per-pixel counts go to OUT/confidence/.", unit="views", minimum=0, maximum=64)
+    consistency_tol: float = option(
+        0.02, "Relative depth difference under which a neighbour agrees with a pixel (0.02 = 2%).",
+        unit="fraction", minimum=0.0, maximum=1.0, min_exclusive=True, max_exclusive=True)
+    mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.min_support > self.consistency_views:
+            raise ConfigError(
+                f"option min_support (--min-support) is {self.min_support} but only "
+                f"consistency_views={self.consistency_views} neighbours are checked; it must be <= that")
+
+
+@dataclass(frozen=True)
+class DensifyConfig(_Section):
+    """The whole run: depth options, fusion options and the device.
+
+    Attributes
+    ----------
+    depth : :class:`DepthConfig`.
+    fusion : :class:`FusionConfig`.
+    device : "auto" (CUDA when available), "cpu" or "cuda", for ONNX sessions and TSDF fusion.
+    preset : the name of the preset it was made from (informational).
+    """
+
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    device: str = option("auto", "Device for TSDF fusion and ONNX models (auto: CUDA when available).",
+                         choices=("auto", "cpu", "cuda"), signature=False)
+    preset: str = field(default="default", metadata={})
+
+    # ------------------------------------------------------------ building
+
+    @classmethod
+    def from_preset(cls, preset: str = "default", **options) -> "DensifyConfig":
+        """The named preset with ``options`` (flat field names) overriding its values."""
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        return PRESETS[preset].with_options(**options)
+
+    def with_options(self, **options) -> "DensifyConfig":
+        """A copy with the given flat options replaced (``lam=2``, ``voxel_size=0.01``, ...)."""
+        index = option_index()
+        unknown = [k for k in options if k not in index]
+        if unknown:
+            hints = []
+            for k in unknown:
+                close = difflib.get_close_matches(k, list(index), n=1)
+                hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            raise ConfigError(f"unknown option(s): {', '.join(hints)}")
+        parts: dict[str, dict] = {"depth": {}, "fusion": {}, "top": {}}
+        for k, v in options.items():
+            parts[index[k]][k] = v
+        depth = replace(self.depth, **parts["depth"]) if parts["depth"] else self.depth
+        fusion = replace(self.fusion, **parts["fusion"]) if parts["fusion"] else self.fusion
+        return replace(self, depth=depth, fusion=fusion, **parts["top"])
+
+    def flat(self) -> dict:
+        """Every option by its flat name (what :meth:`with_options` takes)."""
+        out = {}
+        for section in (self.depth, self.fusion):
+            out.update({f.name: getattr(section, f.name) for f in fields(section)})
+        out["device"] = self.device
+        return out
+
+    # ------------------------------------------------------------ models
+
+    def resolved(self) -> "DensifyConfig":
+        """A copy whose ``prior`` / ``refiner`` are resolved: an explicit choice wins, else the
+        environment variable, else the built-in stage; file specs become absolute paths.
+
+        Raises :class:`~sfm_densify.errors.ModelNotFoundError` for a file or name that does not exist.
+        """
+        prior = _resolve_model(self.depth.prior, PRIOR_ENV, "planar", BUILTIN_PRIORS)
+        refiner = _resolve_model(self.depth.refiner, REFINER_ENV, "none", BUILTIN_REFINERS)
+        return replace(self, depth=replace(self.depth, prior=prior, refiner=refiner))
+
+    def depth_signature(self) -> dict:
+        """The depth options a resumed run must share, JSON-ready.
+
+        Model files enter as path plus sha256, model objects by their ``name``. Call on a
+        :meth:`resolved` config.
+        """
+        sig = {}
+        for f in fields(self.depth):
+            if not f.metadata.get("signature", True):
+                continue
+            v = getattr(self.depth, f.name)
+            if f.name in ("prior", "refiner"):
+                v = model_identity(v)
+            elif isinstance(v, Path):
+                v = str(v)
+            sig[f.name] = v
+        return sig
+
+
+def _resolve_model(spec: Any, env_var: str, builtin: str, builtins: tuple) -> Any:
+    if spec is None or (isinstance(spec, str) and spec == ""):
+        spec = os.environ.get(env_var) or builtin
+    if not isinstance(spec, (str, os.PathLike)):
+        return spec  # an object given through the API
+    if str(spec) in builtins:
+        return str(spec)
+    from .models.onnx_model import resolve_model_path
+
+    return str(resolve_model_path(spec).resolve())
+
+
+def model_identity(spec: Any) -> Any:
+    """How a resolved model choice is recorded: a built-in name, ``{"path", "sha256"}``, or an object's name."""
+    if isinstance(spec, str) and (spec in BUILTIN_PRIORS or spec in BUILTIN_REFINERS):
+        return spec
+    if isinstance(spec, (str, os.PathLike)):
+        from .models.onnx_model import file_sha256
+
+        return {"path": str(spec), "sha256": file_sha256(spec)}
+    return getattr(spec, "name", type(spec).__name__)
+
+
+def option_index() -> dict[str, str]:
+    """Flat option name -> the part that holds it ("depth", "fusion" or "top")."""
+    index = {f.name: "depth" for f in fields(DepthConfig)}
+    index.update({f.name: "fusion" for f in fields(FusionConfig)})
+    index["device"] = "top"
+    return index
+
+
+def option_fields() -> list[tuple[str, dataclasses.Field]]:
+    """(part, field) of every user-facing option, in help order."""
+    out = [("depth", f) for f in fields(DepthConfig)]
+    out += [("fusion", f) for f in fields(FusionConfig)]
+    out += [("top", f) for f in fields(DensifyConfig) if f.metadata.get("help")]
+    return out
+
+
+#: Named presets. ``fast``: the embedded planar prior, Poisson alignment, no refiner, no
+#: multi-view stage. ``default`` is what a plain run uses; it equals ``fast`` until the
+#: multi-view stage and the learned refiner earn their place in it.
+PRESETS: dict[str, DensifyConfig] = {
+    "fast": DensifyConfig(preset="fast"),
+    "default": DensifyConfig(preset="default"),
+}
