@@ -14,7 +14,8 @@ Public entry points
 
 This package imports neither torch nor onnx: the network definition
 (:mod:`.ldcm`) and the exporter (:mod:`.export`) need torch and are imported
-only when exporting; :mod:`.testing` (tiny models for tests) needs onnx.
+only when exporting. Tiny models with known outputs for the tests are built by
+``tests/helpers/onnx_models.py`` (needs onnx).
 """
 
 from __future__ import annotations
