@@ -44,3 +44,8 @@ class DensifyError(SfmDensifyError, RuntimeError):
 
 class EmptyResultError(DensifyError):
     """A run finished without a usable result (no view densified, or nothing fused)."""
+
+
+class StageOutputError(DensifyError):
+    """A stage (prior, alignment, refiner) returned an unusable result for one view; the
+    depth stage skips that view with this message as the reason."""

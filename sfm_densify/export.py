@@ -7,6 +7,7 @@ the README ("Outputs"). Units: SfM units, or metres when the run was given a sca
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -17,23 +18,70 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from .errors import DensifyError
 from .geometry import scale_pose
 from .imageio import encode_png  # noqa: F401  (re-exported for writers of PNGs)
 
 PNG_SCALE_FILE = "png_scale.json"
+#: Prefix of every temporary file and folder this tool creates; a later run removes the
+#: ones a killed run left behind.
+TMP_PREFIX = ".sfmd-tmp."
+#: PNG depth range: depths up to this factor times the 99.9th percentile of the SfM
+#: depths are encoded; farther ones are stored as 0 (no value) in the PNG only.
+PNG_RANGE_FACTOR = 1.5
+PNG_RANGE_PERCENTILE = 99.9
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
+def file_mode() -> int:
+    """Permissions of a new file under the process umask (what ``open`` would give)."""
+    return 0o666 & ~_UMASK
+
+
+def dir_mode() -> int:
+    return 0o777 & ~_UMASK
+
+
+def _disk_full(exc: OSError) -> bool:
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 @contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (same suffix); rename it over ``path`` on success."""
+    """Yield a temporary path beside ``path`` (same suffix); rename it over ``path`` on success.
+
+    The temporary file gets the permissions ordinary file creation gives under the
+    process umask. A full disk raises :class:`~sfm_densify.errors.DensifyError` naming
+    the file; the temporary file is removed on any failure.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{path.stem}.", suffix=f".tmp{path.suffix}",
+                                   dir=path.parent)
+    except OSError as exc:
+        if _disk_full(exc):
+            raise DensifyError(f"disk full: cannot create a file beside {path} ({exc.strerror})") from exc
+        raise
     os.close(fd)
     tmp = Path(tmp)
     try:
+        os.chmod(tmp, file_mode())
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        if _disk_full(exc):
+            raise DensifyError(f"disk full while writing {path} ({exc.strerror}); free some space and run "
+                               "the same command again to resume") from exc
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -41,41 +89,70 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
 
 def write_bytes(path: Path | str, data: bytes) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+
+
+def stage_bytes(path: Path | str, data: bytes) -> Path:
+    """Write ``data`` to a new temporary file beside ``path`` (flushed to disk) and return it;
+    the caller renames it into place (see :meth:`sfm_densify.workspace.Workspace.commit`)."""
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{path.stem}.", suffix=f".tmp{path.suffix}",
+                                   dir=path.parent)
+        try:
+            os.fchmod(fd, file_mode())
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError as exc:
+        if _disk_full(exc):
+            raise DensifyError(f"disk full while writing {path} ({exc.strerror}); free some space and run "
+                               "the same command again to resume") from exc
+        raise
+    return Path(tmp)
 
 
 def write_json(path: Path | str, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
-def depth_paths(out_dir: Path, image_name: str) -> tuple[Path, Path]:
-    """(npy, png) paths of a view's depth."""
-    base = Path(out_dir) / "depth" / image_name
-    return base.with_name(base.name + ".npy"), base.with_name(base.name + ".png")
+def png_depth_unit(sfm_depths_max_robust: float) -> float:
+    """The PNG quantum (output units per PNG step) for a robust maximum depth (output units)."""
+    return float(sfm_depths_max_robust * PNG_RANGE_FACTOR / 65535.0)
 
 
-def write_depth(out_dir: Path, image_name: str, depth: np.ndarray, depth_unit: float) -> Path:
-    """Write a view's depth as .npy (float32) and 16-bit PNG (value * depth_unit = depth).
-
-    The PNG is written first and the .npy last: the .npy marks the view as finished.
-    Depths above 65535 * depth_unit are stored as 0 in the PNG only.
-    """
-    npy, png = depth_paths(out_dir, image_name)
-    depth = np.ascontiguousarray(depth, dtype=np.float32)
-    q = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0) / depth_unit)
+def encode_depth_png(depth: np.ndarray, depth_unit: float) -> bytes:
+    """16-bit PNG of a depth map: value = round(depth / depth_unit); 0 where there is no depth
+    or the depth lies beyond 65535 steps (never a wrong value)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        q = np.round(np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) / depth_unit)
     q[(q > 65535) | (q < 0)] = 0
-    write_bytes(png, encode_png(q.astype(np.uint16)))
+    return encode_png(q.astype(np.uint16))
+
+
+def write_depth(npy: Path, png: Path, depth: np.ndarray, depth_unit: float) -> None:
+    """Write a view's depth as 16-bit PNG (value * depth_unit = depth), then as .npy (float32).
+
+    The .npy is written last: with its record in ``views.jsonl`` it marks the view finished.
+    """
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    write_bytes(png, encode_depth_png(depth, depth_unit))
     with atomic_path(npy) as tmp:
         with open(tmp, "wb") as fh:
             np.save(fh, depth)
-    return npy
 
 
-def write_png_scale(out_dir: Path, depth_unit: float, units: str) -> None:
-    write_json(Path(out_dir) / "depth" / PNG_SCALE_FILE, {
-        "depth_unit": depth_unit, "units": units,
-        "meaning": "depth = png_value * depth_unit; png_value 0 = no depth",
-    })
+def png_scale_record(depth_unit: float, units: str) -> dict:
+    """The content of ``depth/png_scale.json``."""
+    return {"depth_unit": depth_unit, "units": units, "max_depth": 65535 * depth_unit,
+            "meaning": "depth = png_value * depth_unit; png_value 0 = no depth (none, or beyond max_depth)",
+            "range_rule": f"max_depth = {PNG_RANGE_FACTOR} x the {PNG_RANGE_PERCENTILE}th percentile of the "
+                          "SfM observation depths"}
 
 
 def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
@@ -118,19 +195,17 @@ def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
     return ("\n".join(header) + "\n").encode("ascii") + body
 
 
-def write_point_cloud(path: Path | str, pcd) -> None:
-    """Write a legacy Open3D point cloud (points, normals, colours) as binary PLY."""
-    write_bytes(path, encode_ply(np.asarray(pcd.points),
-                                 normals=np.asarray(pcd.normals) if pcd.has_normals() else None,
-                                 colors=np.asarray(pcd.colors) if pcd.has_colors() else None))
+def point_cloud_ply(pcd) -> bytes:
+    """Binary PLY of a legacy Open3D point cloud (points, normals, colours)."""
+    return encode_ply(np.asarray(pcd.points), normals=np.asarray(pcd.normals) if pcd.has_normals() else None,
+                      colors=np.asarray(pcd.colors) if pcd.has_colors() else None)
 
 
-def write_mesh(path: Path | str, mesh) -> None:
-    """Write a legacy Open3D triangle mesh (vertices, normals, colours, faces) as binary PLY."""
-    write_bytes(path, encode_ply(
-        np.asarray(mesh.vertices), triangles=np.asarray(mesh.triangles),
-        normals=np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
-        colors=np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
+def mesh_ply(mesh) -> bytes:
+    """Binary PLY of a legacy Open3D triangle mesh (vertices, normals, colours, faces)."""
+    return encode_ply(np.asarray(mesh.vertices), triangles=np.asarray(mesh.triangles),
+                      normals=np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
+                      colors=np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None)
 
 
 def camera_records(views: list, scale: float = 1.0) -> dict:
@@ -153,23 +228,27 @@ def camera_records(views: list, scale: float = 1.0) -> dict:
             for view in views}
 
 
-def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
-    """Write the output views' undistorted cameras and poses: ``OUT/cameras.json`` and the
-    COLMAP binary model ``OUT/sparse/`` (PINHOLE cameras, poses, no points).
+def write_sparse_model(final: Path, views: list, scale: float = 1.0) -> list[Path]:
+    """Write the output views' undistorted cameras and poses as a COLMAP binary model
+    (PINHOLE cameras, poses, no points) into the folder ``final``, replacing it whole.
 
     Parameters
     ----------
-    views : list of :class:`sfm_densify.scene.View`.
+    final : the model folder (``OUT/sparse``).
+    views : list of :class:`sfm_densify.scene.View` (poses in SfM units).
     scale : output units per SfM unit; translations are multiplied by it.
+
+    Returns
+    -------
+    The files written, inside ``final``.
     """
     import pycolmap
 
-    out_dir = Path(out_dir)
-    entries = camera_records(views, scale)
+    final = Path(final)
     rec = pycolmap.Reconstruction()
     cam_ids: dict[tuple, int] = {}
     for view in views:
-        T = np.asarray(entries[view.name]["cam_from_world"])
+        T = scale_pose(view.cam_from_world, scale)
         key = (view.width, view.height, *np.round(view.K[[0, 1, 0, 1], [0, 1, 2, 2]], 9))
         if key not in cam_ids:
             cam = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height,
@@ -179,16 +258,25 @@ def write_cameras(out_dir: Path, views: list, scale: float = 1.0) -> None:
             cam_ids[key] = cam.camera_id
         im = pycolmap.Image(name=view.name, camera_id=cam_ids[key], image_id=view.image_id)
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:, :3]), T[:, 3]))
-    write_json(out_dir / "cameras.json", entries)
-    tmp = Path(tempfile.mkdtemp(prefix=".sparse.", dir=out_dir))
-    rec.write_binary(str(tmp))
-    final = out_dir / "sparse"
-    # move the old model aside before the new one takes its name, so that one of the
-    # two is always complete on disk
+    parent = final.parent
+    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final.name}.", dir=parent))
     old = None
-    if final.exists():
-        old = Path(tempfile.mkdtemp(prefix=".sparse-old.", dir=out_dir))
-        os.replace(final, old / "sparse")
-    os.replace(tmp, final)
+    try:
+        os.chmod(tmp, dir_mode())
+        rec.write_binary(str(tmp))
+        for f in tmp.iterdir():
+            os.chmod(f, file_mode())
+        # move the old model aside before the new one takes its name, so that one of the
+        # two is always complete on disk
+        if final.exists():
+            old = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final.name}-old.", dir=parent))
+            os.replace(final, old / final.name)
+        os.replace(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if _disk_full(exc):
+            raise DensifyError(f"disk full while writing {final} ({exc.strerror})") from exc
+        raise
     if old is not None:
         shutil.rmtree(old)
+    return sorted(final.iterdir())

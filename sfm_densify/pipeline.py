@@ -37,17 +37,18 @@ import pycolmap
 from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
-from .errors import DensifyError, EmptyResultError, SceneError
+from .errors import DensifyError, EmptyResultError, SceneError, StageOutputError
 from .fusion import FusionView, fuse_views, fusion_params_from_depths, fusion_params_from_stats
 from .geometry import sample_at
 from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
 from .refine import PassThroughRefiner, Refiner
-from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, append_view_record, depth_totals
-from .scene import (View, covisibility, iter_views, load_view_image, read_reconstruction, scene_depth_statistics,
-                    view_from_record)
-from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_for_view
-from .workspace import CAMERAS_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace
+from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, depth_totals, record_line
+from .scene import (View, covisibility, find_model_dir, iter_views, load_view_image, read_reconstruction,
+                    scene_depth_statistics, view_from_record)
+from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_from_observations
+from .workspace import (CAMERAS_FILE, REPORT_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace,
+                        check_image_names)
 
 logger = logging.getLogger(__name__)
 
@@ -150,30 +151,55 @@ def densify_view(
     Returns
     -------
     :class:`ViewDepth` with depth in SfM units, 0 where the prior is invalid.
+
+    Raises
+    ------
+    StageOutputError : a stage returned something unusable (wrong type or shape, no
+        valid value, no valid value at any SfM point); the message names the stage.
     """
+    shape = sparse.depth.shape
     t = {}
     t0 = time.perf_counter()
-    prior_out: PriorOutput = prior.predict(image, sparse.depth)
-    if prior_out.values.shape != sparse.depth.shape:
-        raise DensifyError(
-            f"prior {prior.name!r} returned {prior_out.values.shape}, expected {sparse.depth.shape}")
+    prior_out = prior.predict(image, sparse.depth)
+    if not isinstance(prior_out, PriorOutput):
+        raise StageOutputError(f"prior {prior.name!r} returned a {type(prior_out).__name__}, not a PriorOutput")
+    if prior_out.values.shape != shape:
+        raise StageOutputError(f"prior {prior.name!r} returned shape {prior_out.values.shape}, expected {shape}")
+    if not prior_out.valid.any():
+        raise StageOutputError(f"prior {prior.name!r} returned no valid value (NaN, inf or masked everywhere)")
     t["prior"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rel, valid = relative_depth_from_prior(prior_out, sparse.depth, sparse.weights)
-    if alignment == "poisson":
-        coarse = poisson_align(rel, sparse.depth, weights=sparse.weights, valid=valid, lam=lam)
-    elif alignment == "global":
-        a, b = global_align(rel, sparse.depth, weights=sparse.weights, valid=valid)
-        coarse = np.where(valid, np.maximum(a * rel + b, 0), 0).astype(np.float32)
-    elif alignment == "lwlr":
-        coarse = lwlr_align(rel, sparse.depth, valid=valid).astype(np.float32)
-    else:
-        raise ValueError(f"unknown alignment {alignment!r} (poisson, global, lwlr)")
+    try:
+        rel, valid = relative_depth_from_prior(prior_out, sparse.depth, sparse.weights)
+        if alignment == "poisson":
+            coarse = poisson_align(rel, sparse.depth, weights=sparse.weights, valid=valid, lam=lam)
+        elif alignment == "global":
+            a, b = global_align(rel, sparse.depth, weights=sparse.weights, valid=valid)
+            coarse = np.where(valid, np.maximum(a * rel + b, 0), 0).astype(np.float32)
+        elif alignment == "lwlr":
+            coarse = lwlr_align(rel, sparse.depth, valid=valid).astype(np.float32)
+        else:
+            raise ValueError(f"unknown alignment {alignment!r} (poisson, global, lwlr)")
+    except ValueError as exc:
+        raise StageOutputError(f"aligning prior {prior.name!r} failed: {exc}") from exc
     t["align"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    refined = refiner.refine(image, sparse.depth, coarse, K).depth
-    depth = np.where(valid & np.isfinite(refined) & (refined > 0), refined, 0).astype(np.float32)
+    out = refiner.refine(image, sparse.depth, coarse, K)
+    refined = np.asarray(getattr(out, "depth", None) if out is not None else None)
+    if refined.shape != shape:
+        raise StageOutputError(f"refiner {refiner.name!r} returned depth of shape {refined.shape}, expected {shape}")
+    with np.errstate(invalid="ignore"):
+        usable = np.isfinite(refined) & (refined > 0)
+    depth = np.where(valid & usable, refined, 0).astype(np.float32)
     t["refine"] = time.perf_counter() - t0
+    expected = valid & (coarse > 0)
+    bad = int((expected & ~usable).sum())
+    if expected.any() and not (depth > 0).any():
+        raise StageOutputError(f"refiner {refiner.name!r} returned no usable depth (NaN, inf or <= 0 at every "
+                               "pixel)")
+    if bad:
+        logger.warning("refiner %r returned NaN, inf or <= 0 depth at %.1f%% of the pixels; they get no depth",
+                       refiner.name, 100.0 * bad / max(int(expected.sum()), 1))
     return ViewDepth(depth=depth, coarse=coarse, timings=t)
 
 
@@ -245,18 +271,68 @@ def _heldout_score(rec, view: View, depth: np.ndarray, held: set[int], scale: fl
 
 
 def _load_reconstruction(sparse: Union[Path, str, pycolmap.Reconstruction]):
-    """(reconstruction, JSON identity for the signature)."""
+    """(reconstruction, model folder or None, JSON description of the input)."""
     if isinstance(sparse, pycolmap.Reconstruction):
         if sparse.num_reg_images() == 0:
             raise SceneError("the given reconstruction has no registered image")
-        return sparse, {"reconstruction_sha256": reconstruction_identity(sparse)}
-    return read_reconstruction(sparse), {"sparse_dir": str(Path(sparse).resolve())}
+        return sparse, None, {"reconstruction_sha256": reconstruction_identity(sparse)}
+    model_dir = find_model_dir(sparse)
+    return read_reconstruction(model_dir), model_dir, {"sparse_dir": str(model_dir.resolve())}
 
 
 def _config(config: Optional[DensifyConfig], preset: str, options: dict) -> DensifyConfig:
     if config is None:
         return DensifyConfig.from_preset(preset, **options)
     return config.with_options(**options) if options else config
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p.tobytes() if isinstance(p, np.ndarray) else repr(p).encode())
+        h.update(b"|")
+    return h.hexdigest()[:32]
+
+
+def view_fingerprint(view: View, obs: tuple, image_path: Path, depth_unit: float) -> dict:
+    """Digests of everything a view's depth is computed from (the depth options aside).
+
+    Parameters
+    ----------
+    view : the view (camera, undistorted K, pose in SfM units).
+    obs : its SfM observations after the holdout (:func:`sfm_densify.sparse.observations`).
+    image_path : its image file (size and modification time count, not the content).
+    depth_unit : the run's PNG quantum (a change rewrites every PNG).
+    """
+    try:
+        st = image_path.stat()
+        image = _digest(st.st_size, st.st_mtime_ns)
+    except OSError:
+        image = "missing"
+    return {"camera": _digest(view.source_camera_record(), view.K, view.width, view.height),
+            "pose": _digest(np.asarray(view.cam_from_world, dtype=np.float64)),
+            "observations": _digest(*[np.ascontiguousarray(a) for a in obs]),
+            "image": image, "png": repr(float(depth_unit))}
+
+
+def _depth_file_problem(npy: Path, view: View) -> Optional[str]:
+    """Why a finished view's depth file cannot be reused, or None."""
+    try:
+        d = np.load(npy, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is recomputed
+        return f"{npy} is unreadable ({type(exc).__name__}: {exc})"
+    if d.dtype != np.float32 or d.shape != (view.height, view.width):
+        return f"{npy} holds {d.dtype} {d.shape}, expected float32 {(view.height, view.width)}"
+    with np.errstate(invalid="ignore"):
+        if not np.isfinite(d).all() or (d < 0).any():
+            return f"{npy} holds non-finite or negative values"
+    return None
+
+
+def _changed(old: Optional[dict], new: dict) -> list[str]:
+    if not isinstance(old, dict):
+        return ["everything (no fingerprint recorded)"]
+    return [k for k in new if old.get(k) != new[k]]
 
 
 # ---------------------------------------------------------------------------- depth stage
@@ -273,11 +349,16 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
     reconstruction : a COLMAP model folder (binary or text, or its parent holding ``0/``)
         or an in-memory ``pycolmap.Reconstruction``.
     image_dir : folder the COLMAP image names are relative to.
-    out_dir : output folder (layout in :mod:`sfm_densify.workspace`).
-    overwrite : delete a previous run in ``out_dir`` first instead of resuming it.
+    out_dir : output folder (layout and safety rules in :mod:`sfm_densify.workspace`).
+    overwrite : delete this tool's previous outputs in ``out_dir`` first instead of
+        resuming them.
     progress : show a progress bar.
     preset, **options : a preset name and flat option overrides (when ``config`` is None,
         or on top of it).
+
+    A resumed run reuses a finished view only when its fingerprint (camera, pose,
+    observations, image file, PNG scale) is unchanged and its depth file is readable,
+    of the right shape and finite; other views are recomputed, each with a log line.
 
     Writes ``depth/``, ``cameras.json``, ``sparse/``, ``scene_stats.json``,
     ``views.jsonl``, ``run.json`` and the ``depth`` and ``settings`` parts of
@@ -289,29 +370,36 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
 
     Raises
     ------
-    SceneError, ModelError, ConfigError : input that cannot be used (the message names it).
+    SceneError, ModelError, ConfigError, DensifyError : input or folder that cannot be
+        used (the message names it), before any view is computed.
     EmptyResultError : no view could be densified (after writing the report).
     """
-    from tqdm import tqdm
-
     cfg = _config(config, preset, options).resolved()
-    dcfg = cfg.depth
     image_dir, ws = Path(image_dir), Workspace(out_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder not found")
+    rec, model_dir, rec_input = _load_reconstruction(reconstruction)
+    check_image_names(im.name for im in rec.images.values())
+    inputs = [image_dir] + ([model_dir] if model_dir is not None else [])
+    with ws.open(inputs):
+        return _depth_stage(cfg, rec, rec_input, image_dir, ws, overwrite, progress)
+
+
+def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: Workspace, overwrite: bool,
+                 progress: bool) -> DepthStageResult:
+    from tqdm import tqdm
+
+    dcfg = cfg.depth
     scale = dcfg.scale_factor
     t_start = time.perf_counter()
-
-    rec, rec_identity = _load_reconstruction(reconstruction)
     stats = scene_depth_statistics(rec)
-    signature = {"depth": cfg.depth_signature(),
-                 "inputs": {**rec_identity, "image_dir": str(image_dir.resolve())}}
-    previous = ws.prepare(signature, overwrite)
+    previous = ws.prepare(cfg.depth_signature(), {**rec_input, "image_dir": str(image_dir.resolve())}, overwrite)
     prior, refiner = make_prior(cfg), make_refiner(cfg)
     held = heldout_point_ids(rec.points3D.keys(), dcfg.holdout_fraction, dcfg.holdout_seed)
-    # one PNG quantum for the whole run, from the model alone, so resumed views agree
-    depth_unit = float(stats["max_depth"] * 4.0 * scale / 65535.0)
-    export.write_png_scale(ws.root, depth_unit, dcfg.units)
+    # one PNG quantum for the whole run, from a robust maximum of the SfM depths, so that
+    # an outlier point cannot zero every PNG and resumed views agree
+    depth_unit = export.png_depth_unit(stats["p999_depth"] * scale)
+    ws.write_json("depth/" + export.PNG_SCALE_FILE, export.png_scale_record(depth_unit, dcfg.units))
 
     entries = list(iter_views(rec, max_image_size=dcfg.max_image_size))
     if dcfg.max_views is not None:
@@ -322,7 +410,7 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
 
     def finish(record: ViewRecord) -> None:
         records[record.name] = record
-        append_view_record(ws / VIEWS_FILE, record)
+        ws.append_line(VIEWS_FILE, record_line(record))
         if record.status == SKIPPED:
             logger.warning("skipping %s: %s", record.name, record.reason)
 
@@ -332,48 +420,67 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
         if view is None:
             finish(ViewRecord(name=name, status=SKIPPED, reason=reason))
             continue
-        npy = ws.depth_paths(name)[0]
+        t0 = time.perf_counter()
+        obs = observations(rec, view, exclude=held)
+        fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit)
+        t_obs = time.perf_counter() - t0
+        npy, png = ws.depth_paths(name)
         old = previous.get(name)
-        if npy.exists() and old is not None and old.status == DONE:
-            records[name] = old
-            resumed.add(name)
-            usable.append(view)
-            continue
+        if old is not None and old.status == DONE and npy.exists():
+            changed = _changed(old.fingerprint, fingerprint)
+            problem = None if changed else _depth_file_problem(npy, view)
+            if not changed and problem is None:
+                if not png.exists():
+                    ws.write_bytes(png, export.encode_depth_png(np.load(npy), depth_unit))
+                records[name] = old
+                resumed.add(name)
+                usable.append(view)
+                continue
+            logger.warning("recomputing %s: %s", name,
+                           problem or f"its {', '.join(changed)} changed since the previous run")
         t0 = time.perf_counter()
         try:
             image = load_view_image(view, image_dir)
         except SceneError as exc:
-            finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id))
+            finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id,
+                              fingerprint=fingerprint))
             continue
         t_load = time.perf_counter() - t0
         t0 = time.perf_counter()
-        sparse = sparse_depth_for_view(rec, view, exclude=held)
-        t_sparse = time.perf_counter() - t0
+        sparse = sparse_depth_from_observations(obs, view.height, view.width)
+        t_sparse = time.perf_counter() - t0 + t_obs
         if sparse.count < dcfg.min_points:
             finish(ViewRecord(
                 name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
-                reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}"))
+                reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}",
+                fingerprint=fingerprint))
             continue
-        vd = densify_view(image, sparse, view.K, prior=prior, refiner=refiner,
-                          alignment=dcfg.alignment, lam=dcfg.lam)
+        try:
+            vd = densify_view(image, sparse, view.K, prior=prior, refiner=refiner,
+                              alignment=dcfg.alignment, lam=dcfg.lam)
+        except StageOutputError as exc:
+            finish(ViewRecord(name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
+                              reason=f"{exc} (view {name})", fingerprint=fingerprint))
+            continue
         depth = vd.depth * np.float32(scale)
         t0 = time.perf_counter()
-        export.write_depth(ws.root, name, depth, depth_unit)
+        ws.write_depth(name, depth, depth_unit)
         t_write = time.perf_counter() - t0
         finish(ViewRecord(
             name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
             sparse_points=sparse.count, collisions=sparse.n_collisions, coverage=float((depth > 0).mean()),
             timings_s={"load": t_load, "sparse": t_sparse, **vd.timings, "write": t_write},
-            heldout=_heldout_score(rec, view, depth, held, scale) if held else None))
+            heldout=_heldout_score(rec, view, depth, held, scale) if held else None, fingerprint=fingerprint))
         usable.append(view)
     bar.close()
 
     if usable:
-        export.write_cameras(ws.root, usable, scale)
+        ws.write_json(CAMERAS_FILE, export.camera_records(usable, scale))
+        ws.write_sparse_model(usable, scale)
     ids = {v.image_id: v.name for v in usable}
     neighbours = covisibility(rec, [v.image_id for v in usable], min_shared=MIN_SHARED_POINTS,
                               max_neighbours=STORED_NEIGHBOURS)
-    export.write_json(ws / SCENE_STATS_FILE, {
+    ws.write_json(SCENE_STATS_FILE, {
         "units": dcfg.units, "scale": scale, "sfm_depth_statistics": stats,
         "sfm_depth_statistics_units": "SfM units",
         "neighbours": {ids[i]: [[ids[j], n] for j, n in nb] for i, nb in neighbours.items()},
@@ -381,7 +488,8 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
     totals = depth_totals(records, resumed, time.perf_counter() - t_start)
     ws.update_report(units=dcfg.units, scale=scale, scene=stats, settings=_settings(cfg), depth=totals)
     if not usable:
-        raise EmptyResultError(f"no usable view in the reconstruction (see {ws / 'report.json'})")
+        raise EmptyResultError(f"no usable view in the reconstruction: all {len(records)} skipped (reasons in "
+                               f"{ws / REPORT_FILE})")
     return DepthStageResult(out_dir=ws.root, views=records, totals=totals, resumed=resumed)
 
 
@@ -415,8 +523,9 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
     The TSDF voxel size and ``depth_max`` come from ``scene_stats.json`` (the SfM depth
     statistics), or, for a folder without it, from the depth maps themselves: the
     median and 98th percentile of their valid depths and the median focal length; the
-    consistency check then has no neighbours (logged). Writes ``confidence/``,
-    ``fused.ply``, ``mesh.ply`` and the ``fusion`` part of ``report.json``.
+    consistency check then has no neighbours (logged). Writes ``confidence/`` and then,
+    together (see :meth:`~sfm_densify.workspace.Workspace.commit`), ``fused.ply``,
+    ``mesh.ply`` and the ``fusion`` part of ``report.json``.
 
     Raises
     ------
@@ -424,25 +533,40 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
     EmptyResultError : nothing was fused (0 points).
     """
     cfg = _config(config, preset, options)
-    fcfg = cfg.fusion
     ws = Workspace(out_dir)
+    with ws.open():
+        return _fuse_stage(cfg, ws, image_dir, progress)
+
+
+def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) -> FuseStageResult:
+    import json
+
+    fcfg = cfg.fusion
     cameras = ws.read_json(CAMERAS_FILE)
-    if not isinstance(cameras, dict) or not cameras:
+    if not cameras:
         raise DensifyError(f"{ws / CAMERAS_FILE}: missing or empty; fuse needs the cameras written "
                            "beside the depth maps (run the depth stage first)")
-    views = {name: view_from_record(name, rec) for name, rec in cameras.items()}
+    check_image_names(cameras)
+    try:
+        views = {name: view_from_record(name, rec) for name, rec in cameras.items()}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DensifyError(f"{ws / CAMERAS_FILE}: malformed camera record ({exc})") from exc
     names = [n for n in views if ws.depth_paths(n)[0].exists()]
     if not names:
-        raise DensifyError(f"{ws.depth_dir}: no depth map of any view in {CAMERAS_FILE}")
+        raise DensifyError(f"{ws / 'depth'}: no depth map of any view in {CAMERAS_FILE}")
     missing = len(views) - len(names)
     if missing:
         logger.warning("%d view(s) of %s have no depth map and are left out", missing, CAMERAS_FILE)
 
     def load_depth(name: str) -> np.ndarray:
-        return np.load(ws.depth_paths(name)[0])
+        npy = ws.depth_paths(name)[0]
+        problem = _depth_file_problem(npy, views[name])
+        if problem:
+            raise DensifyError(f"{problem}; run the depth stage again to recompute it")
+        return np.load(npy)
 
     stats_file = ws.read_json(SCENE_STATS_FILE)
-    if isinstance(stats_file, dict) and "sfm_depth_statistics" in stats_file:
+    if stats_file and "sfm_depth_statistics" in stats_file:
         params = fusion_params_from_stats(stats_file["sfm_depth_statistics"], scale=float(stats_file["scale"]),
                                           voxel_size=fcfg.voxel_size, depth_max=fcfg.depth_max,
                                           weight_threshold=fcfg.weight_threshold)
@@ -462,7 +586,7 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
 
     if image_dir is None:
         run = ws.read_json(RUN_FILE, {}) or {}
-        image_dir = ((run.get("signature") or {}).get("inputs") or {}).get("image_dir")
+        image_dir = (run.get("inputs") or {}).get("image_dir") if isinstance(run.get("inputs"), dict) else None
     image_dir = Path(image_dir) if image_dir else None
     if image_dir is None or not image_dir.is_dir():
         logger.warning("no image folder%s: the fused cloud has no colours",
@@ -478,37 +602,40 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
             return None
 
     def write_support(name: str, support: np.ndarray) -> None:
-        export.write_bytes(ws.confidence_path(name), export.encode_png(support))
+        ws.write_bytes(ws.confidence_path(name), export.encode_png(support))
 
     outcome = fuse_views([FusionView(n, views[n].K, views[n].cam_from_world) for n in names], params,
                          load_depth=load_depth, load_color=load_color, neighbours=neighbours,
                          consistency_tol=fcfg.consistency_tol, min_support=fcfg.min_support,
                          write_support=write_support, device=cfg.device, progress=progress)
     t0 = time.perf_counter()
-    fused = ws / "fused.ply"
-    export.write_point_cloud(fused, outcome.point_cloud)
-    mesh_path = None
-    if fcfg.mesh:
-        mesh_path = ws / "mesh.ply"
-        export.write_mesh(mesh_path, outcome.mesh)
-    units = (stats_file or {}).get("units") if isinstance(stats_file, dict) else None
+    units = stats_file.get("units") if stats_file else None
     summary = {
         "params": {"voxel_size": params.voxel_size, "trunc_voxels": params.trunc_voxels,
                    "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
                    "block_resolution": params.block_resolution},
         "params_from": source, "units": units or "units of the depth maps",
         "consistency_views": k, "min_support": fcfg.min_support, "consistency_tol": fcfg.consistency_tol,
-        "views": len(names), "fused_points": len(outcome.point_cloud.points),
+        "mesh": fcfg.mesh, "views": len(names), "fused_points": len(outcome.point_cloud.points),
         "mesh_vertices": len(outcome.mesh.vertices), "mesh_triangles": len(outcome.mesh.triangles),
         "consistent_coverage": outcome.consistent_coverage,
-        "timings_s": {**outcome.timings_s, "write": time.perf_counter() - t0},
+        "timings_s": dict(outcome.timings_s),
     }
-    ws.update_report(fusion=summary)
+    files = {"fused.ply": export.point_cloud_ply(outcome.point_cloud)}
+    if fcfg.mesh:
+        files["mesh.ply"] = export.mesh_ply(outcome.mesh)
+    summary["timings_s"]["encode"] = time.perf_counter() - t0
+    report = ws.read_json(REPORT_FILE, {}) or {}
+    report["fusion"] = summary
+    files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
+    ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"])
+    fused = ws / "fused.ply"
     if summary["fused_points"] == 0:
         raise EmptyResultError(
             f"nothing was fused: 0 points in {fused} (no surface seen by more than "
-            f"{params.weight_threshold:g} view(s); see {ws / 'report.json'})")
-    return FuseStageResult(out_dir=ws.root, fused_ply=fused, mesh_ply=mesh_path, summary=summary)
+            f"{params.weight_threshold:g} view(s); see {ws / REPORT_FILE})")
+    return FuseStageResult(out_dir=ws.root, fused_ply=fused, mesh_ply=ws / "mesh.ply" if fcfg.mesh else None,
+                           summary=summary)
 
 
 # ---------------------------------------------------------------------------- both
@@ -524,12 +651,14 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     sparse_dir : COLMAP model folder (binary or text), its parent holding ``0/``, or an
         in-memory ``pycolmap.Reconstruction``.
     image_dir : folder the COLMAP image names are relative to.
-    out_dir : output folder (layout in :mod:`sfm_densify.workspace`).
+    out_dir : output folder (layout and safety rules in :mod:`sfm_densify.workspace`).
     config : a :class:`~sfm_densify.config.DensifyConfig`; None builds one from ``preset``.
     preset : preset name ("default", "fast").
     overwrite : discard a previous run in ``out_dir`` instead of resuming it.
     progress : show progress bars.
     **options : flat option overrides (see :mod:`sfm_densify.config`), e.g. ``lam=2``.
+
+    The output folder is locked for the whole run (both stages).
 
     Returns
     -------
@@ -537,8 +666,10 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     one-line message naming the file or option when the input cannot be used.
     """
     cfg = _config(config, preset, options)
-    depth = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=progress)
-    fused = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=progress)
-    report = Workspace(out_dir).read_json("report.json", {})
-    return Result(out_dir=Path(out_dir), fused_ply=fused.fused_ply, mesh_ply=fused.mesh_ply, report=report,
+    ws = Workspace(out_dir)
+    with ws.open():
+        depth = depth_stage(cfg, sparse_dir, image_dir, ws.root, overwrite=overwrite, progress=progress)
+        fused = fuse_stage(cfg, ws.root, image_dir=image_dir, progress=progress)
+        report = ws.read_json(REPORT_FILE, {})
+    return Result(out_dir=ws.root, fused_ply=fused.fused_ply, mesh_ply=fused.mesh_ply, report=report,
                   views=depth.views)

@@ -57,6 +57,9 @@ class ViewRecord:
     coverage : share of pixels with depth.
     timings_s : seconds per step (load, sparse, prior, align, refine, write).
     heldout : :class:`HeldoutScore` when tracks were withheld.
+    fingerprint : sha256 digests of what the view's depth was computed from (``camera``,
+        ``pose``, ``observations``, ``image`` size and modification time, ``png`` scale);
+        a resumed run recomputes the view when one of them changed.
     """
 
     name: str
@@ -70,6 +73,7 @@ class ViewRecord:
     coverage: Optional[float] = None
     timings_s: dict = field(default_factory=dict)
     heldout: Optional[HeldoutScore] = None
+    fingerprint: Optional[dict] = None
 
     @property
     def skipped(self) -> bool:
@@ -81,9 +85,22 @@ class ViewRecord:
 
     @classmethod
     def from_json(cls, d: dict) -> "ViewRecord":
+        """Parse one record; raises TypeError / ValueError naming the wrong field."""
+        if not isinstance(d, dict):
+            raise TypeError(f"a view record must be an object, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
         kw = {k: v for k, v in d.items() if k in known}
-        if isinstance(kw.get("heldout"), dict):
+        if not isinstance(kw.get("name"), str) or kw.get("status") not in (DONE, SKIPPED):
+            raise ValueError("a view record needs a string 'name' and a 'status' of done or skipped")
+        for k in ("timings_s", "fingerprint"):
+            if kw.get(k) is not None and not isinstance(kw[k], dict):
+                raise TypeError(f"field {k!r} must be an object")
+        for k in ("width", "height", "sparse_points", "collisions", "image_id"):
+            if kw.get(k) is not None and (not isinstance(kw[k], int) or isinstance(kw[k], bool)):
+                raise TypeError(f"field {k!r} must be an integer")
+        if kw.get("heldout") is not None:
+            if not isinstance(kw["heldout"], dict):
+                raise TypeError("field 'heldout' must be an object")
             kw["heldout"] = HeldoutScore(**{k: v for k, v in kw["heldout"].items()
                                             if k in {f.name for f in fields(HeldoutScore)}})
         return cls(**kw)
@@ -111,14 +128,9 @@ def read_view_records(path: Path) -> dict[str, ViewRecord]:
     return out
 
 
-def append_view_record(path: Path, record: ViewRecord) -> None:
-    """Append one record as a JSON line and flush it to disk."""
-    import os
-
-    with open(path, "a") as fh:
-        fh.write(json.dumps(record.to_json(), sort_keys=True) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+def record_line(record: ViewRecord) -> str:
+    """One record as a JSON line (no newline)."""
+    return json.dumps(record.to_json(), sort_keys=True)
 
 
 def heldout_totals(records: Iterable[ViewRecord]) -> Optional[dict]:

@@ -145,8 +145,17 @@ def read_reconstruction(sparse_dir: Path | str) -> pycolmap.Reconstruction:
     Returns
     -------
     pycolmap.Reconstruction in SfM units.
+
+    Raises
+    ------
+    SceneError : naming the folder or file: not a model, a file empty, truncated or
+        malformed (checked before pycolmap reads it, see :mod:`sfm_densify.model_files`),
+        or no registered image.
     """
+    from .model_files import check_model_files
+
     model_dir = find_model_dir(sparse_dir)
+    check_model_files(model_dir)
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as exc:  # pycolmap raises RuntimeError/ValueError with C++ text
@@ -277,9 +286,9 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
 
     Returns
     -------
-    dict with ``median_depth``, ``p02_depth``, ``p98_depth`` (camera z of every
-    observation with a 3D point), ``median_focal`` (pixels) and ``extent``
-    (diagonal of the 1-99 percentile box of the 3D points).
+    dict with ``median_depth``, ``p02_depth``, ``p98_depth``, ``p999_depth`` and
+    ``max_depth`` (camera z of every observation with a 3D point), ``median_focal``
+    (pixels) and ``extent`` (diagonal of the 1-99 percentile box of the 3D points).
     """
     zs, focals = [], []
     for im in rec.images.values():
@@ -302,7 +311,8 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
     lo, hi = np.percentile(pts, [1, 99], axis=0)
     return dict(
         median_depth=float(np.median(z)), p02_depth=float(np.percentile(z, 2)),
-        p98_depth=float(np.percentile(z, 98)), max_depth=float(z.max()),
+        p98_depth=float(np.percentile(z, 98)), p999_depth=float(np.percentile(z, 99.9)),
+        max_depth=float(z.max()),
         median_focal=float(np.median(focals)), extent=float(np.linalg.norm(hi - lo)),
     )
 

@@ -175,8 +175,13 @@ def sparse_depth_for_view(
     view : the view (undistorted pixel grid).
     exclude : point3D ids withheld from the input (validation tracks).
     """
-    uv, z, ids, tl, err = observations(rec, view, exclude=exclude)
+    return sparse_depth_from_observations(observations(rec, view, exclude=exclude), view.height, view.width)
+
+
+def sparse_depth_from_observations(obs: tuple, height: int, width: int) -> SparseDepth:
+    """Sparse depth map from the output of :func:`observations` (uv, z, ids, track length, error)."""
+    uv, z, ids, tl, err = obs
     w = point_weights(tl, err)
-    depth, wmap, keep, n_coll = rasterize_sparse(uv, z, w, view.height, view.width)
+    depth, wmap, keep, n_coll = rasterize_sparse(uv, z, w, height, width)
     return SparseDepth(depth=depth, weights=wmap, uv=uv[keep], z=z[keep],
                        point3D_ids=ids[keep], n_collisions=n_coll)

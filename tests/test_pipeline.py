@@ -171,9 +171,10 @@ def test_foreign_output_folder_is_refused(plane, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "fused.ply").write_text("someone else's file")
-    with pytest.raises(DensifyError, match="not from sfm-densify"):
-        sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False)
-    assert (out / "fused.ply").read_text() == "someone else's file"
+    for overwrite in (False, True):
+        with pytest.raises(DensifyError, match="fused.ply that sfm-densify did not record as its own"):
+            sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, overwrite=overwrite)
+        assert (out / "fused.ply").read_text() == "someone else's file"
 
 
 def test_bad_input_errors_name_the_file(tmp_path):

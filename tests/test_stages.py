@@ -71,5 +71,5 @@ def test_in_memory_reconstruction(plane, tmp_path):
     b = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "path", progress=False, mesh=False)
     for name in plane.names:
         assert np.load(a.depth_path(name)).tobytes() == np.load(b.depth_path(name)).tobytes()
-    sig = json.loads((tmp_path / "mem" / "run.json").read_text())["signature"]["inputs"]
+    sig = json.loads((tmp_path / "mem" / "run.json").read_text())["inputs"]
     assert len(sig["reconstruction_sha256"]) == 64
