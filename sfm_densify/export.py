@@ -8,6 +8,7 @@ the README ("Outputs"). Units: SfM units, or metres when the run was given a sca
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
 import shutil
@@ -32,26 +33,39 @@ PNG_RANGE_FACTOR = 1.5
 PNG_RANGE_PERCENTILE = 99.9
 
 
-def _current_umask() -> int:
+def current_umask() -> int:
+    """The process umask, read without changing it where Linux reports it (thread-safe)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
 
 
-_UMASK = _current_umask()
-
-
 def file_mode() -> int:
     """Permissions of a new file under the process umask (what ``open`` would give)."""
-    return 0o666 & ~_UMASK
+    return 0o666 & ~current_umask()
 
 
 def dir_mode() -> int:
-    return 0o777 & ~_UMASK
+    """Permissions of a new folder under the process umask (what ``mkdir`` would give)."""
+    return 0o777 & ~current_umask()
 
 
-def _disk_full(exc: OSError) -> bool:
-    return exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+def _disk_full(exc: OSError, where: Optional[Path] = None) -> bool:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return True
+    if exc.errno is None and where is not None:  # e.g. numpy's "N requested and M written"
+        try:
+            return os.statvfs(where).f_bavail == 0
+        except OSError:
+            return False
+    return False
 
 
 @contextmanager
@@ -78,7 +92,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         yield tmp
         os.replace(tmp, path)
     except OSError as exc:
-        if _disk_full(exc):
+        if _disk_full(exc, path.parent):
             raise DensifyError(f"disk full while writing {path} ({exc.strerror}); free some space and run "
                                "the same command again to resume") from exc
         raise
@@ -142,9 +156,9 @@ def write_depth(npy: Path, png: Path, depth: np.ndarray, depth_unit: float) -> N
     """
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     write_bytes(png, encode_depth_png(depth, depth_unit))
-    with atomic_path(npy) as tmp:
-        with open(tmp, "wb") as fh:
-            np.save(fh, depth)
+    buf = io.BytesIO()
+    np.save(buf, depth)
+    write_bytes(npy, buf.getvalue())
 
 
 def png_scale_record(depth_unit: float, units: str) -> dict:

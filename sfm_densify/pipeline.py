@@ -667,7 +667,10 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     """
     cfg = _config(config, preset, options)
     ws = Workspace(out_dir)
-    with ws.open():
+    inputs = [Path(image_dir)]
+    if not isinstance(sparse_dir, pycolmap.Reconstruction):
+        inputs.append(find_model_dir(sparse_dir))
+    with ws.open(inputs):
         depth = depth_stage(cfg, sparse_dir, image_dir, ws.root, overwrite=overwrite, progress=progress)
         fused = fuse_stage(cfg, ws.root, image_dir=image_dir, progress=progress)
         report = ws.read_json(REPORT_FILE, {})

@@ -286,11 +286,13 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
 
     Returns
     -------
-    dict with ``median_depth``, ``p02_depth``, ``p98_depth``, ``p999_depth`` and
-    ``max_depth`` (camera z of every observation with a 3D point), ``median_focal``
+    dict with ``median_depth``, ``p02_depth``, ``p98_depth`` and ``max_depth`` (camera
+    z of every observation with a 3D point); ``p999_depth``: the 99.9th percentile (the
+    lower order statistic) over the 3D points of their farthest observation, so that
+    one outlier point cannot set it however many views observed it; ``median_focal``
     (pixels) and ``extent`` (diagonal of the 1-99 percentile box of the 3D points).
     """
-    zs, focals = [], []
+    zs, focals, pid_list = [], [], []
     for im in rec.images.values():
         if not im.has_pose:
             continue
@@ -298,20 +300,26 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
         ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
         if not ids:
             continue
-        X = np.array([rec.points3D[i].xyz for i in ids if rec.exists_point3D(i)])
+        ids = [i for i in ids if rec.exists_point3D(i)]
+        X = np.array([rec.points3D[i].xyz for i in ids])
         if len(X) == 0:
             continue
         z = X @ T[2, :3] + T[2, 3]
-        zs.append(z[np.isfinite(z) & (z > 0)])
+        ok = np.isfinite(z) & (z > 0)
+        zs.append(z[ok])
+        pid_list.append(np.asarray(ids, dtype=np.int64)[ok])
         focals.append(rec.cameras[im.camera_id].mean_focal_length())
     if not zs or sum(len(z) for z in zs) == 0:
         raise SceneError("the model has no 3D point in front of any camera")
     z = np.concatenate(zs)
+    _, point_index = np.unique(np.concatenate(pid_list), return_inverse=True)
+    farthest = np.zeros(point_index.max() + 1)
+    np.maximum.at(farthest, point_index, z)
     pts = np.array([p.xyz for p in rec.points3D.values()])
     lo, hi = np.percentile(pts, [1, 99], axis=0)
     return dict(
         median_depth=float(np.median(z)), p02_depth=float(np.percentile(z, 2)),
-        p98_depth=float(np.percentile(z, 98)), p999_depth=float(np.percentile(z, 99.9)),
+        p98_depth=float(np.percentile(z, 98)), p999_depth=float(np.percentile(farthest, 99.9, method="lower")),
         max_depth=float(z.max()),
         median_focal=float(np.median(focals)), extent=float(np.linalg.norm(hi - lo)),
     )

@@ -467,6 +467,7 @@ class Workspace:
         for f in files:
             if f.is_symlink() or f.is_file():
                 f.unlink()
+        kept = []
         for d in sorted(dirs, key=lambda p: len(p.parts), reverse=True):
             if d.is_dir() and not d.is_symlink():
                 for p in d.iterdir():
@@ -476,8 +477,11 @@ class Workspace:
                     d.rmdir()
                 except OSError:
                     logger.warning("%s: kept (it holds files sfm-densify did not write)", d)
+                    kept.append(d)
         (self.state_dir / MANIFEST_FILE).unlink(missing_ok=True)
         self._recorded = set()
+        for d in sorted(kept, key=lambda p: len(p.parts)):
+            self._record("d", d)  # still this tool's folder, with someone else's files in it
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
