@@ -117,12 +117,10 @@ def main(argv=None) -> int:
                                      **fuse(lin_depth, "linear", [wt])[wt]),
         "SfM points": ev.sfm_row(),
     }
-    rh = scene.room_half
     parts = {
-        "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt, rh),
-        "linear interpolation": recall_by_part(ev.sim3.apply(load_points(work / "linear" / "fused.ply")), ev.gt,
-                                               rh),
-        "SfM points": recall_by_part(ev.sfm_points(), ev.gt, rh),
+        "default pipeline": recall_by_part(ev.sim3.apply(load_points(result.out_dir / "fused.ply")), ev.gt),
+        "linear interpolation": recall_by_part(ev.sim3.apply(load_points(work / "linear" / "fused.ply")), ev.gt),
+        "SfM points": recall_by_part(ev.sfm_points(), ev.gt),
     }
     # depth on the pixels that both the pipeline and the interpolation predict
     common = {n: (d > 0) for n, d in lin_depth.items()}

@@ -12,6 +12,10 @@ __version__ = "0.2.0"
 # cv2 before pycolmap: in the other order their bundled zlibs clash and a PNG write
 # aborts the process (see sfm_densify.imageio; our own PNG writer is safe either way).
 import cv2  # noqa: E402, F401
+import numba  # noqa: E402
+
+# the parallel kernels need no TBB; trying it first only warns about an old system TBB
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 from .config import PRESETS, DensifyConfig, DepthConfig, FusionConfig  # noqa: E402
 from .errors import (ConfigError, DensifyError, EmptyResultError, ImageReadError, ModelError,  # noqa: E402

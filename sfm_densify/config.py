@@ -185,10 +185,26 @@ class DepthConfig(_Section):
     max_views: Optional[int] = option(
         None, "Densify only the first N views (by image name), for quick trials.", unit="views",
         minimum=1, signature=False, metavar="N")
+    multiview: bool = option(
+        False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
+               "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")
+    mv_sources: int = option(
+        4, "Neighbouring views each view's depth is checked against photometrically (multi-view stage).",
+        unit="views", minimum=1, maximum=16)
+    mv_window: int = option(
+        5, "Side of the NCC window of the multi-view stage's last search round, at its working "
+           "resolution (half the view's); the first round and the refinement use 2 more, the "
+           "full-resolution pass 4 more.", unit="pixels", minimum=3, maximum=15)
+    mv_prior_weight: float = option(
+        0.05, "Pull of the multi-view stage towards the input depth, in cost units (1 - NCC); reached "
+              "at 10% depth difference, so texture-less regions keep their input depth.",
+        unit="cost units", minimum=0.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _model_spec_ok(self.prior, "prior (--prior)", BUILTIN_PRIORS)
+        if self.mv_window % 2 == 0:
+            raise ConfigError(f"option mv_window (--mv-window) must be odd, got {self.mv_window}")
         for name in ("prior_sha256", "refiner_sha256"):
             v = getattr(self, name)
             if v is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", str(v).strip()):
@@ -229,6 +245,21 @@ class FusionConfig(_Section):
     consistency_tol: float = option(
         0.02, "Relative depth difference under which a neighbour agrees with a pixel (0.02 = 2%).",
         unit="fraction", minimum=0.0, maximum=1.0, min_exclusive=True, max_exclusive=True)
+    visibility_filter: bool = option(
+        False, "Drop pixels that more neighbours see through (the point floats in front of what they "
+               "see, by more than --free-space-tol) than agree with.",
+        flag="--visibility-filter/--no-visibility-filter")
+    free_space_tol: float = option(
+        0.05, "How far in front of a neighbour's surface a point must lie to count as seen through.",
+        unit="fraction of depth", minimum=0.0, maximum=1.0, min_exclusive=True, max_exclusive=True)
+    min_triangulation_deg: float = option(
+        0.0, "Drop pixels whose 3D point none of the checking neighbours (--consistency-views) sees "
+             "under at least this angle (far, poorly constrained surfaces); 0 turns the check off.",
+        unit="degrees", minimum=0.0, maximum=30.0)
+    single_view_twice: bool = option(
+        False, "Integrate twice the pixels no neighbour can check whose photometric score is at least 0.5, "
+               "so a surface only one view sees survives --weight-threshold 1.",
+        flag="--single-view-twice/--no-single-view-twice")
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
 
     def __post_init__(self) -> None:
@@ -362,9 +393,10 @@ def option_fields() -> list[tuple[str, dataclasses.Field]]:
 
 
 #: Named presets. ``fast``: the embedded planar prior, Poisson alignment, no refiner, no
-#: multi-view stage. ``default`` is what a plain run uses; it equals ``fast`` until the
-#: multi-view stage and the learned refiner earn their place in it.
+#: multi-view stage. ``default`` (what a plain run uses): the same with the multi-view
+#: photometric stage.
 PRESETS: dict[str, DensifyConfig] = {
     "fast": DensifyConfig(preset="fast"),
-    "default": DensifyConfig(preset="default"),
+    "default": DensifyConfig(depth=DepthConfig(multiview=True), fusion=FusionConfig(min_triangulation_deg=2.0),
+                             preset="default"),
 }

@@ -20,8 +20,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
+import numba as nb
+
 from .config import FusionConfig
-from .geometry import backproject, project, sample_at
 
 logger = logging.getLogger(__name__)
 
@@ -244,39 +245,86 @@ class TSDFFusion:
         return pcd
 
 
-def consistency_support(
-    depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
-    neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rel_tol: float = 0.01,
-) -> np.ndarray:
-    """How many neighbouring views agree with each pixel's depth.
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _check_against(depth, K, T, dj, Kj, Tj, rel_tol, free_tol, support, violation, checked):
+    """Compare every pixel's depth with one neighbour's depth map (accumulates counts)."""
+    H, W = depth.shape
+    Hj, Wj = dj.shape
+    # neighbour-from-view transform: x_j = A x_cam + b
+    A = Tj[:, :3] @ T[:, :3].T
+    b = Tj[:, 3] - A @ T[:, 3]
+    for i in nb.prange(H):
+        for j in range(W):
+            d = depth[i, j]
+            if not (d > 0.0):
+                continue
+            x = (j + 0.5 - K[0, 2]) / K[0, 0] * d
+            y = (i + 0.5 - K[1, 2]) / K[1, 1] * d
+            X0 = A[0, 0] * x + A[0, 1] * y + A[0, 2] * d + b[0]
+            X1 = A[1, 0] * x + A[1, 1] * y + A[1, 2] * d + b[1]
+            z = A[2, 0] * x + A[2, 1] * y + A[2, 2] * d + b[2]
+            if not (z > 0.0):
+                continue
+            u = np.floor(Kj[0, 0] * X0 / z + Kj[0, 2])
+            v = np.floor(Kj[1, 1] * X1 / z + Kj[1, 2])
+            if u < 0 or v < 0 or u >= Wj or v >= Hj:
+                continue
+            dn = dj[int(v), int(u)]
+            if not (dn > 0.0):
+                continue
+            checked[i, j] += 1
+            if abs(z - dn) <= rel_tol * dn:
+                support[i, j] += 1
+            elif z < dn * (1.0 - free_tol):
+                violation[i, j] += 1
 
-    A pixel's 3D point is projected into each neighbour; the neighbour agrees when
-    its own depth at that pixel equals the point's depth there within ``rel_tol``
-    (relative). Depth edges that interpolation smeared disagree between views,
-    because each view's interpolation spans them differently.
+
+def geometric_consistency(
+    depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+    neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rel_tol: float = 0.02,
+    free_tol: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How the neighbouring views' depth maps agree with each pixel's depth.
+
+    A pixel's 3D point is projected into each neighbour and compared with the
+    neighbour's own depth at that pixel:
+
+    * **support**: the depths agree within ``rel_tol`` (relative);
+    * **violation**: the point lies in front of what the neighbour sees by more than
+      ``free_tol``: the neighbour looks through it, so one of the two depths is wrong
+      (smeared interpolation across a depth edge floats points in mid-air);
+    * a point behind the neighbour's surface is occluded there: no evidence either way;
+    * **checked**: the neighbours that have a depth where the point projects.
 
     Parameters
     ----------
     depth : (H, W) float32 camera z of the view, scene units, 0 = none.
     K, cam_from_world : the view's (3, 3) intrinsics and (3, 4) pose.
     neighbours : list of (depth_j (H_j, W_j), K_j, cam_from_world_j), same units.
-    rel_tol : relative depth tolerance.
 
     Returns
     -------
-    (H, W) uint8 count of agreeing neighbours (0 where the view has no depth).
+    support, violation, checked : (H, W) uint8 counts (0 where the view has no depth).
     """
-    X = backproject(depth, K, cam_from_world).reshape(-1, 3)
-    has = depth.ravel() > 0
-    support = np.zeros(depth.size, np.uint8)
-    Xh = X[has]
+    shape = depth.shape
+    support = np.zeros(shape, np.uint8)
+    violation = np.zeros(shape, np.uint8)
+    checked = np.zeros(shape, np.uint8)
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    Kf, Tf = np.asarray(K, np.float64), np.asarray(cam_from_world, np.float64)
     for d_j, K_j, T_j in neighbours:
-        uv, z = project(Xh, K_j, T_j)
-        dj, ok = sample_at(d_j, uv)
-        ok &= z > 0
-        agree = ok & (dj > 0) & (np.abs(z - dj) <= rel_tol * dj)
-        support[np.flatnonzero(has)[agree]] += 1
-    return support.reshape(depth.shape)
+        _check_against(d, Kf, Tf, np.ascontiguousarray(d_j, dtype=np.float32), np.asarray(K_j, np.float64),
+                       np.asarray(T_j, np.float64), float(rel_tol), float(free_tol), support, violation, checked)
+    return support, violation, checked
+
+
+def consistency_support(
+    depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+    neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rel_tol: float = 0.01,
+) -> np.ndarray:
+    """(H, W) uint8: how many neighbouring views agree with each pixel's depth within
+    ``rel_tol`` (the support count of :func:`geometric_consistency`)."""
+    return geometric_consistency(depth, K, cam_from_world, neighbours, rel_tol=rel_tol)[0]
 
 
 @dataclass
@@ -295,23 +343,162 @@ class FusionView:
     cam_from_world: np.ndarray
 
 
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _best_angle(depth, K, T, centers, out):
+    """Per pixel: the largest angle (degrees) at its 3D point between the rays to this
+    view's centre and to any of ``centers`` (N, 3) (world frame)."""
+    H, W = depth.shape
+    R = T[:, :3]
+    t = T[:, 3]
+    C = -(R.T @ t)
+    for i in nb.prange(H):
+        for j in range(W):
+            d = depth[i, j]
+            out[i, j] = 0.0
+            if not (d > 0.0):
+                continue
+            xc = (j + 0.5 - K[0, 2]) / K[0, 0] * d - t[0]
+            yc = (i + 0.5 - K[1, 2]) / K[1, 1] * d - t[1]
+            zc = d - t[2]
+            X0 = R[0, 0] * xc + R[1, 0] * yc + R[2, 0] * zc
+            X1 = R[0, 1] * xc + R[1, 1] * yc + R[2, 1] * zc
+            X2 = R[0, 2] * xc + R[1, 2] * yc + R[2, 2] * zc
+            a0, a1, a2 = C[0] - X0, C[1] - X1, C[2] - X2
+            na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            best = 0.0
+            for k in range(centers.shape[0]):
+                b0, b1, b2 = centers[k, 0] - X0, centers[k, 1] - X1, centers[k, 2] - X2
+                nb_ = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+                c = (a0 * b0 + a1 * b1 + a2 * b2) / max(na * nb_, 1e-30)
+                c = min(1.0, max(-1.0, c))
+                ang = np.degrees(np.arccos(c))
+                if ang > best:
+                    best = ang
+            out[i, j] = best
+
+
+def triangulation_angle(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                        centers: np.ndarray) -> np.ndarray:
+    """(H, W) float32: the best triangulation angle (degrees) that any of the camera
+    ``centers`` (N, 3), world frame, offers for each pixel's 3D point (0 without depth).
+    A depth seen under less than a degree or two from every other view is poorly
+    constrained (far surfaces under forward motion, surfaces at the focus of expansion)."""
+    out = np.zeros(depth.shape, np.float32)
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    if len(c):
+        _best_angle(np.ascontiguousarray(depth, dtype=np.float32), np.asarray(K, np.float64),
+                    np.asarray(cam_from_world, np.float64), c, out)
+    return out
+
+
+@dataclass(frozen=True)
+class FilterRule:
+    """Which pixels of a view are fused (see :func:`fuse_views`).
+
+    Attributes
+    ----------
+    min_support : at least this many neighbours must agree (0: no such requirement).
+    consistency_tol : relative depth difference under which a neighbour agrees.
+    visibility : drop a pixel when more neighbours see through it than agree with it.
+    free_space_tol : how far in front of a neighbour's surface a point must lie to count
+        as seen through (relative depth).
+    min_triangulation_deg : drop a pixel when no covisible view sees its point under at
+        least this angle (0: off).
+    single_view_twice : pixels that no neighbour can check (outside their images) and
+        whose photometric score is at least ``single_view_score`` are integrated twice, so
+        that a surface only this view sees survives a weight threshold of 1.
+    """
+
+    min_support: int = 0
+    consistency_tol: float = 0.02
+    visibility: bool = False
+    free_space_tol: float = 0.05
+    min_triangulation_deg: float = 0.0
+    single_view_twice: bool = False
+    single_view_score: float = 0.5
+
+
+@dataclass
+class ViewCheck:
+    """One view's fusion account: the depth to fuse, the confidence map, counts, and the
+    depth to integrate a second time (single-view rule) or None."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    stats: dict
+    twice: Optional[np.ndarray] = None
+
+
+def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, neighbours: list, rule: FilterRule,
+               *, score: Optional[np.ndarray] = None, angle_centers: Optional[np.ndarray] = None) -> ViewCheck:
+    """Geometric checks of one view's depth and its confidence map.
+
+    Parameters
+    ----------
+    depth : (H, W) float32, output units; K, cam_from_world : the view's camera.
+    neighbours : list of (depth_j, K_j, cam_from_world_j) to check against.
+    rule : :class:`FilterRule`.
+    score : (H, W) photometric score in [0, 1] from the multi-view stage, or None.
+    angle_centers : (N, 3) centres of the covisible views for the triangulation angle.
+
+    Returns
+    -------
+    :class:`ViewCheck`. The confidence is ``0.5 * photometric + 0.5 * geometric`` in
+    [0, 1], with geometric = supporting / checking neighbours (0.5 when none could
+    check: unknown), photometric = the score (0 without one), and 0 for filtered pixels.
+    """
+    has = depth > 0
+    keep = has.copy()
+    if neighbours:
+        sup, vio, chk = geometric_consistency(depth, K, cam_from_world, neighbours, rel_tol=rule.consistency_tol,
+                                              free_tol=rule.free_space_tol)
+    else:
+        sup = vio = chk = np.zeros(depth.shape, np.uint8)
+    if rule.min_support > 0 and neighbours:
+        keep &= sup >= rule.min_support
+    if rule.visibility:
+        keep &= ~(vio.astype(np.int16) > sup.astype(np.int16))
+    if rule.min_triangulation_deg > 0 and angle_centers is not None and len(angle_centers):
+        keep &= triangulation_angle(depth, K, cam_from_world, angle_centers) >= rule.min_triangulation_deg
+    photometric = np.zeros(depth.shape, np.float32) if score is None else np.asarray(score, np.float32)
+    geometric = np.where(chk > 0, sup / np.maximum(chk, 1).astype(np.float32), 0.5).astype(np.float32)
+    confidence = np.where(keep, 0.5 * photometric + 0.5 * geometric, 0.0).astype(np.float32)
+    fused = np.where(keep, depth, 0).astype(np.float32)
+    n = max(int(has.sum()), 1)
+    stats = {"kept": float(keep.sum() / n), "supported": float(((sup >= 1) & has).sum() / n),
+             "mean_support": float(sup[has].mean()) if has.any() else 0.0, "unchecked": float(((chk == 0) & has).sum() / n)}
+    twice = None
+    if rule.single_view_twice and score is not None:
+        mask = keep & (chk == 0) & (photometric >= rule.single_view_score)
+        stats["single_view_twice"] = float(mask.sum() / n)
+        if mask.any():
+            twice = np.where(mask, depth, 0).astype(np.float32)
+    return ViewCheck(fused, confidence, stats, twice)
+
+
+def confidence_png(confidence: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 of a confidence in [0, 1]: ``round(255 * confidence)`` (0 = not fused)."""
+    return np.round(np.clip(confidence, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
 @dataclass
 class FusionOutcome:
     """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud``, per-view
-    ``consistent_coverage`` (share of pixels with depth and enough support) and ``timings_s``."""
+    ``view_stats`` (shares of kept, supported and unchecked pixels) and ``timings_s``."""
 
     mesh: object
     point_cloud: object
-    consistent_coverage: dict
+    view_stats: dict
     timings_s: dict
 
 
 def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Callable[[str], np.ndarray],
                load_color: Callable[[str], Optional[np.ndarray]], neighbours: dict[str, list[str]],
-               consistency_tol: float = 0.02, min_support: int = 0,
-               write_support: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
+               rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
+               angle_centers: Optional[dict[str, np.ndarray]] = None,
+               write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
                progress: bool = True) -> FusionOutcome:
-    """Multi-view consistency and TSDF fusion of a set of depth maps, in view order.
+    """Geometric checks, confidence and TSDF fusion of a set of depth maps, in view order.
 
     Parameters
     ----------
@@ -320,11 +507,11 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     load_depth : name -> (H, W) float32 depth (output units, 0 = none); called a few
         times per view (a small cache keeps the neighbours' maps).
     load_color : name -> (H, W, 3) uint8 RGB of the undistorted view, or None.
-    neighbours : name -> the names of the views each depth is checked against (empty:
-        no check for that view).
-    consistency_tol : relative depth difference under which a neighbour agrees.
-    min_support : pixels with fewer agreeing neighbours are not fused (0 = fuse all).
-    write_support : called with each view's (H, W) uint8 support counts.
+    neighbours : name -> the names of the views each depth is checked against.
+    rule : :class:`FilterRule`, which pixels are fused.
+    load_score : name -> (H, W) photometric score in [0, 1], or None.
+    angle_centers : name -> (N, 3) centres of its covisible views (triangulation angle).
+    write_confidence : called with each view's (H, W) confidence in [0, 1].
     device : "cpu", "cuda" or "auto" for the TSDF.
 
     Returns
@@ -337,31 +524,32 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     k_max = max((len(n) for n in neighbours.values()), default=0)
     cache = _LRU(load_depth, size=2 * k_max + 2)
     t0 = time.perf_counter()
-    t_consistency = 0.0
-    coverage = {}
+    t_check = 0.0
+    stats = {}
     tsdf = TSDFFusion(params, device=device)
     for view in tqdm(views, desc="fusion", unit="view", disable=not progress):
         depth = cache.get(view.name)
-        nb = [by_name[n] for n in neighbours.get(view.name, []) if n in by_name]
-        if nb:
-            t1 = time.perf_counter()
-            support = consistency_support(depth, view.K, view.cam_from_world,
-                                          [(cache.get(v.name), v.K, v.cam_from_world) for v in nb],
-                                          rel_tol=consistency_tol)
-            if write_support is not None:
-                write_support(view.name, support)
-            if min_support > 0:
-                depth = np.where(support >= min_support, depth, 0).astype(np.float32)
-            coverage[view.name] = float(((support >= max(min_support, 1)) & (depth > 0)).mean())
-            t_consistency += time.perf_counter() - t1
-        tsdf.integrate(depth, load_color(view.name), view.K, view.cam_from_world)
-    t_integrate = time.perf_counter() - t0 - t_consistency
+        t1 = time.perf_counter()
+        nb = [(cache.get(n), by_name[n].K, by_name[n].cam_from_world)
+              for n in neighbours.get(view.name, []) if n in by_name]
+        checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
+                             score=load_score(view.name) if load_score else None,
+                             angle_centers=(angle_centers or {}).get(view.name))
+        if write_confidence is not None:
+            write_confidence(view.name, checked.confidence)
+        twice = checked.twice
+        stats[view.name] = checked.stats
+        t_check += time.perf_counter() - t1
+        color = load_color(view.name)
+        tsdf.integrate(checked.depth, color, view.K, view.cam_from_world)
+        if twice is not None:
+            tsdf.integrate(twice, color, view.K, view.cam_from_world)
+    t_integrate = time.perf_counter() - t0 - t_check
     t0 = time.perf_counter()
     mesh = tsdf.mesh()
     pcd = tsdf.point_cloud(mesh=mesh)
-    return FusionOutcome(mesh=mesh, point_cloud=pcd, consistent_coverage=coverage,
-                         timings_s={"consistency": t_consistency, "integrate": t_integrate,
-                                    "extract": time.perf_counter() - t0})
+    return FusionOutcome(mesh=mesh, point_cloud=pcd, view_stats=stats,
+                         timings_s={"checks": t_check, "integrate": t_integrate, "extract": time.perf_counter() - t0})
 
 
 class _LRU:

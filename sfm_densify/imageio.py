@@ -118,3 +118,15 @@ def decode_stored_png(data: bytes) -> np.ndarray:
     img = rows.copy().view(">u2" if bit_depth == 16 else np.uint8).astype(
         np.uint16 if bit_depth == 16 else np.uint8)
     return img.reshape(h, w, channels) if channels == 3 else img.reshape(h, w)
+
+
+def read_png(path: Path | str) -> np.ndarray:
+    """Read a grey PNG (uint8 or uint16) as written by this project or any other tool."""
+    import cv2
+
+    path = Path(path)
+    data = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise ImageReadError(f"{path}: cannot decode the PNG")
+    return img

@@ -27,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional, Union
 
@@ -38,7 +38,8 @@ from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
 from .errors import DensifyError, EmptyResultError, SceneError, StageOutputError
-from .fusion import FusionView, fuse_views, fusion_params_from_depths, fusion_params_from_stats
+from .fusion import (FilterRule, FusionView, confidence_png, fuse_views, fusion_params_from_depths,
+                     fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
@@ -401,9 +402,9 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     depth_unit = export.png_depth_unit(stats["p999_depth"] * scale)
     ws.write_json("depth/" + export.PNG_SCALE_FILE, export.png_scale_record(depth_unit, dcfg.units))
 
-    entries = list(iter_views(rec, max_image_size=dcfg.max_image_size))
-    if dcfg.max_views is not None:
-        entries = entries[: dcfg.max_views]
+    all_entries = list(iter_views(rec, max_image_size=dcfg.max_image_size))
+    entries = all_entries if dcfg.max_views is None else all_entries[: dcfg.max_views]
+    mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg) if dcfg.multiview else None
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
     usable: list[View] = []
@@ -423,6 +424,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         t0 = time.perf_counter()
         obs = observations(rec, view, exclude=held)
         fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit)
+        if mv is not None:
+            fingerprint["sources"] = mv.fingerprint(view)
         t_obs = time.perf_counter() - t0
         npy, png = ws.depth_paths(name)
         old = previous.get(name)
@@ -462,15 +465,22 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             finish(ViewRecord(name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
                               reason=f"{exc} (view {name})", fingerprint=fingerprint))
             continue
-        depth = vd.depth * np.float32(scale)
+        timings = {"load": t_load, "sparse": t_sparse, **vd.timings}
+        depth_sfm, mv_info = vd.depth, None
+        if mv is not None:
+            t0 = time.perf_counter()
+            depth_sfm, score, mv_info = mv.refine(view, image, vd.depth, sparse.depth, cfg)
+            ws.write_bytes(ws.photometric_path(name), export.encode_png(np.round(score * 255).astype(np.uint8)))
+            timings["multiview"] = time.perf_counter() - t0
+        depth = depth_sfm * np.float32(scale)
         t0 = time.perf_counter()
         ws.write_depth(name, depth, depth_unit)
-        t_write = time.perf_counter() - t0
+        timings["write"] = time.perf_counter() - t0
         finish(ViewRecord(
             name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
             sparse_points=sparse.count, collisions=sparse.n_collisions, coverage=float((depth > 0).mean()),
-            timings_s={"load": t_load, "sparse": t_sparse, **vd.timings, "write": t_write},
-            heldout=_heldout_score(rec, view, depth, held, scale) if held else None, fingerprint=fingerprint))
+            timings_s=timings, heldout=_heldout_score(rec, view, depth, held, scale) if held else None,
+            fingerprint=fingerprint, multiview=mv_info))
         usable.append(view)
     bar.close()
 
@@ -491,6 +501,74 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         raise EmptyResultError(f"no usable view in the reconstruction: all {len(records)} skipped (reasons in "
                                f"{ws / REPORT_FILE})")
     return DepthStageResult(out_dir=ws.root, views=records, totals=totals, resumed=resumed)
+
+
+class _MultiViewSources:
+    """Source selection and a small cache of source images for the multi-view stage."""
+
+    def __init__(self, rec, all_entries, entries, image_dir: Path, dcfg):
+        from .multiview import select_sources
+
+        self.views = {v.image_id: v for v, _, _ in all_entries if v is not None}
+        self.image_dir = image_dir
+        wanted = [v.image_id for v, _, _ in entries if v is not None]
+        self.sources = select_sources(rec, wanted, dcfg.mv_sources, candidates=list(self.views))
+        self._grey: dict[int, np.ndarray] = {}
+        self._cache_size = 4 * dcfg.mv_sources + 4
+
+    def fingerprint(self, view: View) -> str:
+        parts = []
+        for i in self.sources.get(view.image_id, []):
+            v = self.views[i]
+            try:
+                st = (self.image_dir / v.name).stat()
+                stamp = (st.st_size, st.st_mtime_ns)
+            except OSError:
+                stamp = "missing"
+            parts.append((v.name, v.source_camera_record(), stamp))
+            parts.append(np.asarray(v.cam_from_world, dtype=np.float64))
+        return _digest(*parts)
+
+    def _source(self, image_id: int):
+        from .multiview import SourceView, to_grey
+
+        if image_id not in self._grey:
+            v = self.views[image_id]
+            self._grey[image_id] = to_grey(load_view_image(v, self.image_dir))
+            while len(self._grey) > self._cache_size:
+                self._grey.pop(next(iter(self._grey)))
+        else:
+            self._grey[image_id] = self._grey.pop(image_id)
+        v = self.views[image_id]
+        return SourceView(self._grey[image_id], v.K, v.cam_from_world)
+
+    def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
+               cfg: DensifyConfig):
+        """(refined depth (SfM units), photometric score, report entry)."""
+        from .multiview import MultiViewParams, refine_depth
+
+        sources, names, problems = [], [], []
+        for i in self.sources.get(view.image_id, []):
+            try:
+                sources.append(self._source(i))
+                names.append(self.views[i].name)
+            except SceneError as exc:
+                problems.append(str(exc))
+        if not sources:
+            note = "no usable neighbouring view (too few shared SfM points or triangulation angles out of range)"
+            if problems:
+                note = "no neighbouring image could be read: " + "; ".join(problems)
+            logger.warning("multi-view stage: %s keeps its input depth: %s", view.name, note)
+            return depth, np.zeros(depth.shape, np.float32), {"sources": [], "note": note}
+        d = cfg.depth
+        res = refine_depth(image, depth, view.K, view.cam_from_world, sources,
+                           MultiViewParams(window=d.mv_window + 2, round_windows=(d.mv_window + 2, d.mv_window),
+                                           full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight),
+                           sparse_depth=sparse_depth)
+        info = {"sources": names, "textured": res.info.get("textured_share")}
+        if problems:
+            info["note"] = "unreadable neighbours left out: " + "; ".join(problems)
+        return res.depth, res.score, info
 
 
 def _settings(cfg: DensifyConfig) -> dict:
@@ -601,13 +679,35 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
         except SceneError:
             return None
 
-    def write_support(name: str, support: np.ndarray) -> None:
-        ws.write_bytes(ws.confidence_path(name), export.encode_png(support))
+    def write_confidence(name: str, confidence: np.ndarray) -> None:
+        ws.write_bytes(ws.confidence_path(name), export.encode_png(confidence_png(confidence)))
 
+    def load_score(name: str) -> Optional[np.ndarray]:
+        p = ws.photometric_path(name)
+        if not p.exists():
+            return None
+        from .imageio import read_png
+
+        score = read_png(p)
+        if score.shape != (views[name].height, views[name].width):
+            logger.warning("%s: wrong size %s, ignored", p, score.shape)
+            return None
+        return score.astype(np.float32) / 255.0
+
+    from .geometry import camera_center
+
+    centers = {n: camera_center(views[n].cam_from_world) for n in names}
+    # the triangulation angle is measured against the views that check the pixel: a depth
+    # they cannot constrain is not trusted because some far-away view could have
+    angle_centers = {n: np.array([centers[m] for m in neighbours[n]] or np.zeros((0, 3))).reshape(-1, 3)
+                     for n in names}
+    rule = FilterRule(min_support=fcfg.min_support, consistency_tol=fcfg.consistency_tol,
+                      visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
+                      min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice)
     outcome = fuse_views([FusionView(n, views[n].K, views[n].cam_from_world) for n in names], params,
-                         load_depth=load_depth, load_color=load_color, neighbours=neighbours,
-                         consistency_tol=fcfg.consistency_tol, min_support=fcfg.min_support,
-                         write_support=write_support, device=cfg.device, progress=progress)
+                         load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
+                         load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
+                         device=cfg.device, progress=progress)
     t0 = time.perf_counter()
     units = stats_file.get("units") if stats_file else None
     summary = {
@@ -615,10 +715,10 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                    "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
                    "block_resolution": params.block_resolution},
         "params_from": source, "units": units or "units of the depth maps",
-        "consistency_views": k, "min_support": fcfg.min_support, "consistency_tol": fcfg.consistency_tol,
+        "consistency_views": k, "rule": asdict(rule),
         "mesh": fcfg.mesh, "views": len(names), "fused_points": len(outcome.point_cloud.points),
         "mesh_vertices": len(outcome.mesh.vertices), "mesh_triangles": len(outcome.mesh.triangles),
-        "consistent_coverage": outcome.consistent_coverage,
+        "per_view": outcome.view_stats,
         "timings_s": dict(outcome.timings_s),
     }
     files = {"fused.ply": export.point_cloud_ply(outcome.point_cloud)}

@@ -58,8 +58,12 @@ class ViewRecord:
     timings_s : seconds per step (load, sparse, prior, align, refine, write).
     heldout : :class:`HeldoutScore` when tracks were withheld.
     fingerprint : sha256 digests of what the view's depth was computed from (``camera``,
-        ``pose``, ``observations``, ``image`` size and modification time, ``png`` scale);
-        a resumed run recomputes the view when one of them changed.
+        ``pose``, ``observations``, ``image`` size and modification time, ``png`` scale,
+        ``sources`` of the multi-view stage); a resumed run recomputes the view when one
+        of them changed.
+    multiview : the multi-view stage's account: ``sources`` (image names), ``textured``
+        (share of the view with enough texture to match), or ``note`` when it kept the
+        input depth (e.g. no usable neighbour).
     """
 
     name: str
@@ -74,6 +78,7 @@ class ViewRecord:
     timings_s: dict = field(default_factory=dict)
     heldout: Optional[HeldoutScore] = None
     fingerprint: Optional[dict] = None
+    multiview: Optional[dict] = None
 
     @property
     def skipped(self) -> bool:
@@ -92,7 +97,7 @@ class ViewRecord:
         kw = {k: v for k, v in d.items() if k in known}
         if not isinstance(kw.get("name"), str) or kw.get("status") not in (DONE, SKIPPED):
             raise ValueError("a view record needs a string 'name' and a 'status' of done or skipped")
-        for k in ("timings_s", "fingerprint"):
+        for k in ("timings_s", "fingerprint", "multiview"):
             if kw.get(k) is not None and not isinstance(kw[k], dict):
                 raise TypeError(f"field {k!r} must be an object")
         for k in ("width", "height", "sparse_points", "collisions", "image_id"):
@@ -158,7 +163,8 @@ def depth_totals(records: dict[str, ViewRecord], resumed: set[str], wall_s: floa
     -------
     dict with ``views``, ``done``, ``skipped``, ``resumed`` (counts), ``skipped_views``
     (name -> reason), ``timings_s`` (seconds per step, summed over the views computed in
-    this run), ``wall_s`` and, with withheld tracks, ``heldout`` (:func:`heldout_totals`).
+    this run), ``wall_s``, with withheld tracks ``heldout`` (:func:`heldout_totals`), and
+    ``multiview_notes`` (name -> why the multi-view stage kept a view's input depth).
     """
     done = [r for r in records.values() if r.status == DONE]
     stages: dict[str, float] = {}
@@ -174,4 +180,8 @@ def depth_totals(records: dict[str, ViewRecord], resumed: set[str], wall_s: floa
     held = heldout_totals(records.values())
     if held is not None:
         out["heldout"] = held
+    notes = {r.name: r.multiview["note"] for r in records.values()
+             if r.multiview is not None and r.multiview.get("note")}
+    if notes:
+        out["multiview_notes"] = notes
     return out

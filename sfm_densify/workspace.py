@@ -66,8 +66,8 @@ COMMIT_FILE = "commit.json"
 
 #: The top-level names this tool writes (a folder holding any of them without a manifest
 #: is not taken over).
-OUTPUTS = ("depth", "confidence", "sparse", "fused.ply", "mesh.ply", REPORT_FILE, RUN_FILE, CAMERAS_FILE,
-           VIEWS_FILE, SCENE_STATS_FILE)
+OUTPUTS = ("depth", "confidence", "photometric", "sparse", "fused.ply", "mesh.ply", REPORT_FILE, RUN_FILE,
+           CAMERAS_FILE, VIEWS_FILE, SCENE_STATS_FILE)
 
 
 # ---------------------------------------------------------------------------- names
@@ -178,6 +178,10 @@ class Workspace:
 
     def confidence_path(self, name: str) -> Path:
         return self.path(f"confidence/{normalize_image_name(name)}.png")
+
+    def photometric_path(self, name: str) -> Path:
+        """``photometric/<name>.png``: the multi-view stage's photometric score (uint8, 255 x NCC)."""
+        return self.path(f"photometric/{normalize_image_name(name)}.png")
 
     # ------------------------------------------------------------ manifest
 

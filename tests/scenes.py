@@ -43,12 +43,40 @@ def plane_depth(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: i
     return s
 
 
+def plane_texture(xy: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 RGB of the plane's texture at world (x, y): smooth value noise, the same
+    in every view (so that the images are photo-consistent)."""
+    from sfm_densify.demo.scenes import solid_noise
+
+    P = np.concatenate([xy, np.zeros((len(xy), 1))], 1)
+    a = solid_noise(P, octaves=(2.0, 4.0, 8.0), salt=3, falloff=0.3)
+    b = solid_noise(P, octaves=(1.0, 3.0), salt=4)
+    g = np.clip((a - 0.5) * 3.0 + 0.5, 0, 1)
+    rgb = np.stack([g, 0.6 * g + 0.4 * b, 0.8 * b + 0.2], 1)
+    return np.clip(np.round(255 * rgb), 0, 255).astype(np.uint8)
+
+
+def _render_plane(cam: pycolmap.Camera, T: np.ndarray, width: int, height: int, plane_z: float) -> np.ndarray:
+    """The plane z_world = plane_z seen by a (possibly distorted) camera, one ray per pixel centre."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays = np.asarray(cam.cam_from_img(np.stack([u.ravel(), v.ravel()], 1)), dtype=np.float64)
+    rays = np.concatenate([rays, np.ones((len(rays), 1))], 1)
+    R, t = T[:, :3], T[:, 3]
+    center = -R.T @ t
+    rw = rays @ R  # world directions
+    s = (plane_z - center[2]) / rw[:, 2]
+    hit = center + s[:, None] * rw
+    return plane_texture(hit[:, :2]).reshape(height, width, 3)
+
+
 def plane_project(root: Path, *, model: str = "SIMPLE_RADIAL", n_views: int = 4, n_points: int = 400,
                   width: int = 96, height: int = 72, plane_z: float = 5.0, seed: int = 0,
                   text: bool = False) -> PlaneProject:
     """Write a COLMAP project of a textured plane; observations are exact projections.
 
     The camera model is ``model`` (distorted unless a pinhole model), shared by all views.
+    The images show the plane's texture (:func:`plane_texture`) through that camera, so
+    they agree with each other as real photographs of the plane would.
     """
     rng = np.random.default_rng(seed)
     root = Path(root)
@@ -86,8 +114,7 @@ def plane_project(root: Path, *, model: str = "SIMPLE_RADIAL", n_views: int = 4,
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:, :3]), T[:, 3]))
         for k, j in enumerate(np.nonzero(inside)[0]):
             rec.add_observation(pids[j], pycolmap.TrackElement(i + 1, k))
-        img = (rng.uniform(0, 255, (height, width, 3))).astype(np.uint8)
-        write_bytes(image_dir / name, encode_png(img))
+        write_bytes(image_dir / name, encode_png(_render_plane(cam, T, width, height, plane_z)))
     rec.update_point_3d_errors()
     if text:
         rec.write_text(str(sparse_dir))

@@ -24,7 +24,8 @@ def models(tmp_path_factory):
 
 
 def _run(ex, out, **opts):
-    return sfm_densify.densify(ex.sparse_dir, ex.image_dir, out, progress=False, max_views=VIEWS,
+    # the fast preset: these tests check the models' wiring, not the multi-view stage after them
+    return sfm_densify.densify(ex.sparse_dir, ex.image_dir, out, preset="fast", progress=False, max_views=VIEWS,
                                mesh=False, **opts)
 
 

@@ -28,7 +28,18 @@ def plane(tmp_path):
     return plane_project(tmp_path / "scene", model="SIMPLE_RADIAL")
 
 
+def test_plane_depth_of_the_fast_path(plane, tmp_path):
+    res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "fast", preset="fast", progress=False)
+    for name in plane.names:
+        view, gt = _gt(plane, name)
+        d = np.load(res.depth_path(name))
+        m = d > 0
+        assert m.mean() > 0.95 and np.median(np.abs(d[m] / gt[m] - 1)) < 1e-3
+        assert np.abs(d[m] / gt[m] - 1).max() < 0.02
+
+
 def test_plane_depth_and_outputs(plane, tmp_path):
+    """The default preset (with the multi-view stage) on a textured plane with exact SfM points."""
     out = tmp_path / "out"
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, progress=False, holdout_fraction=0.1)
     assert res.report["depth"]["done"] == len(plane.names)
@@ -38,8 +49,10 @@ def test_plane_depth_and_outputs(plane, tmp_path):
         assert d.dtype == np.float32 and d.shape == (view.height, view.width)
         m = d > 0
         assert m.mean() > 0.95  # all but the corners beyond the triangulation
-        assert np.median(np.abs(d[m] / gt[m] - 1)) < 1e-3
-        assert np.abs(d[m] / gt[m] - 1).max() < 0.02
+        err = np.abs(d[m] / gt[m] - 1)
+        # the multi-view stage keeps the exact input but at a few pixels of this 96 x 72
+        # view (48 x 36 at its working resolution), where smooth texture is ambiguous
+        assert np.median(err) < 1e-3 and np.percentile(err, 99) < 0.02 and err.max() < 0.15
         # the 16-bit PNG holds the same depth at its documented quantum
         import cv2
         png = cv2.imread(str(out / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
@@ -224,7 +237,7 @@ def test_png_writing_survives_pycolmap_first(plane, tmp_path):
                         str(out / "confidence" / f"{name}.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.startswith("uint16 (71, 96) uint8 ")
-    assert 1 <= int(r.stdout.split()[-1]) <= 3  # up to 3 neighbours agree (4 views)
+    assert 128 <= int(r.stdout.split()[-1]) <= 255  # confidence 0-255: the views agree
 
 
 def test_model_environment_variables(plane, tmp_path, monkeypatch):

@@ -48,7 +48,8 @@ def test_fuse_stage_on_a_bare_folder_derives_its_settings(plane, tmp_path):
         shutil.copy(run.depth_path(name), bare / "depth" / f"{name}.npy")
     f = fuse_stage(None, bare, progress=False)
     assert f.summary["params_from"].startswith("the depth maps")
-    assert f.summary["consistency_views"] == 4 and f.summary["consistent_coverage"] == {}
+    assert f.summary["consistency_views"] == 4
+    assert all(v["unchecked"] == 1.0 for v in f.summary["per_view"].values())  # no neighbours known
     # the voxel follows the same rule (2 pixels at the median depth) from the depth maps
     v_run = run.report["fusion"]["params"]["voxel_size"]
     assert f.summary["params"]["voxel_size"] == pytest.approx(v_run, rel=0.05)

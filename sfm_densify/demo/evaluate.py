@@ -86,12 +86,13 @@ backproject = backproject_valid
 
 
 def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float,
-                seed: int = 0) -> np.ndarray:
+                seed: int = 0, return_triangles: bool = False):
     """Points sampled uniformly by area on a triangle mesh, about one per ``spacing**2``.
 
     Parameters
     ----------
     vertices : (V, 3); triangles : (F, 3) int; spacing : mean point spacing (same units).
+    return_triangles : also return the (N,) index of each point's triangle.
 
     Returns
     -------
@@ -107,7 +108,8 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, spacing: float,
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    return a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
+    pts = a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
+    return (pts, tri) if return_triangles else pts
 
 
 def visible_mask(points: np.ndarray, cameras: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
@@ -143,6 +145,8 @@ class GroundTruth:
     diagonal: float  # of the bounding box of ``points``
     mesh_diagonal: float  # of the whole GT mesh's bounding box
     spacing: float
+    labels: Optional[np.ndarray] = None  # (N,) part label of each sample
+    part_names: tuple = ()
     _tree: object = None
 
     def tree(self):
@@ -167,15 +171,17 @@ def ground_truth_points(scene, spacing: Optional[float] = None, seed: int = 0) -
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     mesh_diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     spacing = mesh_diag * 0.002 if spacing is None else float(spacing)
-    pts = sample_mesh(V, F, spacing, seed)
+    pts, tri = sample_mesh(V, F, spacing, seed, return_triangles=True)
     cams = scene.gt_cameras()
     seen = visible_mask(pts, ((c["K"], c["cam_from_world"], scene.gt_depth(n)) for n, c in cams.items()),
                         rel_tol=0.005, abs_tol=2 * spacing)
     pts = pts[seen]
+    parts = scene.face_parts() if hasattr(scene, "face_parts") else None
+    labels = parts[tri[seen]] if parts is not None and len(parts) == len(F) else None
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     logger.info("GT: %d visible surface samples at %.4f m, diagonal %.3f m (mesh %.3f m)",
                 len(pts), spacing, diag, mesh_diag)
-    return GroundTruth(pts, diag, mesh_diag, spacing)
+    return GroundTruth(pts, diag, mesh_diag, spacing, labels, tuple(getattr(scene, "part_names", ())))
 
 
 # --------------------------------------------------------------------------- baselines
@@ -315,36 +321,19 @@ def reconstruction_scores(points_gt: np.ndarray, gt: GroundTruth,
     return out
 
 
-def surface_parts(points_gt: np.ndarray, room_half: float, tol: float = 0.01) -> np.ndarray:
-    """Label GT points of the example's room: 0 = floor, 1 = walls, 2 = objects.
-
-    Parameters
-    ----------
-    points_gt : (N, 3) GT frame, metres; ``room_half`` as in
-        :func:`sfm_densify.demo.scenes.procedural_scene` (``ExampleScene.room_half``);
-        ``tol`` metres.
-    """
-    P = np.asarray(points_gt, np.float64)
-    lab = np.full(len(P), 2, np.int64)
-    lab[np.max(np.abs(P[:, :2]), axis=1) > room_half - tol] = 1
-    lab[P[:, 2] < tol] = 0
-    return lab
-
-
-PART_NAMES = ("floor", "walls", "objects")
-
-
-def recall_by_part(points_gt: np.ndarray, gt: GroundTruth, room_half: float, fraction: float = 0.02) -> dict:
-    """Recall at ``fraction`` of the GT diagonal on each part (floor / walls / objects)."""
+def recall_by_part(points_gt: np.ndarray, gt: GroundTruth, fraction: float = 0.02) -> dict:
+    """Recall at ``fraction`` of the GT diagonal on each labelled part of the GT surface
+    (e.g. ground / walls / objects; the labels come from the scene generator)."""
     from scipy.spatial import cKDTree
 
+    if gt.labels is None:
+        return {}
     pts = np.asarray(points_gt, np.float64).reshape(-1, 3)
-    lab = surface_parts(gt.points, room_half)
     if len(pts) == 0:
-        return {n: 0.0 for n in PART_NAMES}
+        return {n: 0.0 for n in gt.part_names}
     d = cKDTree(pts).query(gt.points, workers=-1)[0] < fraction * gt.diagonal
-    return {n: float(d[lab == k].mean()) if np.any(lab == k) else float("nan")
-            for k, n in enumerate(PART_NAMES)}
+    return {n: float(d[gt.labels == k].mean()) if np.any(gt.labels == k) else float("nan")
+            for k, n in enumerate(gt.part_names)}
 
 
 def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3,

@@ -40,14 +40,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .scenes import Renderer, look_at, procedural_scene
+from .scenes import Renderer, look_at, make_scene, procedural_scene, room_scene
 
 if TYPE_CHECKING:
     import pycolmap
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ExampleScene", "SCENES", "SceneSpec", "build_example", "camera_poses", "intrinsics", "run_example"]
+__all__ = ["ExampleScene", "SCENES", "SceneSpec", "build_example", "camera_poses", "intrinsics", "run_example",
+           "view_lighting", "EVAL_SEEDS", "TRAIN_SEED_MIN"]
 
 
 # --------------------------------------------------------------------------- scene sizes
@@ -61,6 +62,9 @@ class SceneSpec:
     ----------
     n_views : number of rendered images.
     width, height : image size in pixels.
+    kind : the scene kind (:data:`sfm_densify.demo.scenes.SCENE_KINDS`).
+    path : camera layout: "ring" (an arc or full ring around the z axis, looking inwards)
+        or "street" (forward along +x, looking down the street).
     focal_factor : focal length in pixels divided by ``width`` (fx = fy).
     arc_deg : angular span of the camera positions around the scene centre, degrees
         (360 = full ring, the views are then evenly spaced without a duplicate).
@@ -68,6 +72,10 @@ class SceneSpec:
     height_m : mean camera height above the floor, metres.
     supersample : RGB anti-aliasing, rays per pixel along each axis.
     min_registered_fraction : SfM must register at least this share of the images.
+    light_jitter : per-view random change of the light: exposure gain uniform in
+        1 +- this, light direction turned by up to 30 degrees x this (0 = the same light
+        for every view).
+    target_height : height of the points the ring cameras look at, metres (a range).
     """
 
     n_views: int
@@ -79,14 +87,32 @@ class SceneSpec:
     height_m: float = 1.5
     supersample: int = 2
     min_registered_fraction: float = 0.8
+    kind: str = "room"
+    path: str = "ring"
+    light_jitter: float = 0.0
+    target_height: tuple = (0.5, 0.8)
+    street_length: float = 14.0
 
 
-#: The example's scene sizes: ``standard`` (24 views of 640x480 on a full ring) and
-#: ``tiny`` (8 views of 320x240 on a 70 degree arc, for quick checks and tests).
+#: The example's scenes: ``standard`` (the textured room, 24 views of 640x480 on a full
+#: ring) and ``tiny`` (8 views of 320x240 on a 70 degree arc, for quick checks and tests);
+#: and the benchmark kinds, each 24 views of 640x480 with the light and exposure changed
+#: a little per view: ``weak_room`` (plain walls, low-contrast floor tiles), ``object``
+#: (an object group on a ground plane, far wall, full ring) and ``street`` (facades,
+#: parked cars, posts and trees, sky; forward motion).
+#: Seeds: evaluation scenes use 0-99; training data for a learned refiner uses seeds of
+#: 1000 and up, so that no evaluation scene is ever trained on.
 SCENES: dict[str, SceneSpec] = {
     "standard": SceneSpec(n_views=24, width=640, height=480, arc_deg=360.0),
     "tiny": SceneSpec(n_views=8, width=320, height=240, arc_deg=70.0, radius=3.0),
+    "weak_room": SceneSpec(n_views=24, width=640, height=480, kind="weak_room", light_jitter=0.15),
+    "object": SceneSpec(n_views=24, width=640, height=480, kind="object", radius=3.5, height_m=1.6,
+                        light_jitter=0.15, target_height=(0.4, 0.6)),
+    "street": SceneSpec(n_views=24, width=640, height=480, kind="street", path="street", height_m=1.6,
+                        light_jitter=0.15, min_registered_fraction=0.7),
 }
+EVAL_SEEDS = range(0, 100)
+TRAIN_SEED_MIN = 1000
 #: Half the side of the example room, metres (its floor is [-ROOM_HALF, ROOM_HALF]^2).
 ROOM_HALF = 4.5
 
@@ -112,12 +138,23 @@ def intrinsics(scene: SceneSpec | str) -> np.ndarray:
 def camera_poses(scene: SceneSpec | str, seed: int = 0) -> list[np.ndarray]:
     """Cam_from_world (3, 4) poses of a scene spec, GT frame, deterministic in ``seed``.
 
-    Cameras lie on an arc of radius ``radius`` around the z axis, with a small height
-    wobble (so the centres are not coplanar), looking at points near the axis.
+    "ring": cameras lie on an arc of radius ``radius`` around the z axis, with a small
+    height wobble (so the centres are not coplanar), looking at points near the axis.
+    "street": cameras walk along +x at about 1.6 m, swaying sideways, looking down the
+    street with a little yaw.
     """
     p = _spec(scene)
     rng = np.random.default_rng(seed + 1000)
     n = p.n_views
+    if p.path == "street":
+        poses = []
+        for k in range(n):
+            x = p.street_length * k / max(n - 1, 1)
+            c = np.array([x, 0.6 * np.sin(0.9 * k), p.height_m + 0.1 * np.sin(2.3 * k)])
+            yaw = np.deg2rad(rng.uniform(-12, 12))
+            target = c + [6.0 * np.cos(yaw), 6.0 * np.sin(yaw), rng.uniform(0.0, 0.8)]
+            poses.append(look_at(c, target))
+        return poses
     if p.arc_deg >= 360.0:
         ang = np.deg2rad(np.arange(n) * 360.0 / n)
     else:
@@ -126,9 +163,25 @@ def camera_poses(scene: SceneSpec | str, seed: int = 0) -> list[np.ndarray]:
     for k, t in enumerate(ang):
         c = np.array([p.radius * np.cos(t), p.radius * np.sin(t),
                       p.height_m + 0.2 * np.sin(2.7 * k + 0.3)])
-        target = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.5, 0.8)])
+        target = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(*p.target_height)])
         poses.append(look_at(c, target))
     return poses
+
+
+def view_lighting(scene: SceneSpec | str, seed: int) -> list:
+    """Per-view :class:`~sfm_densify.demo.scenes.Lighting`, deterministic in ``seed``."""
+    from .scenes import LIGHT, Lighting
+
+    p = _spec(scene)
+    if p.light_jitter <= 0:
+        return [Lighting() for _ in range(p.n_views)]
+    rng = np.random.default_rng(seed + 2000)
+    out = []
+    for _ in range(p.n_views):
+        d = np.asarray(LIGHT) / np.linalg.norm(LIGHT) + rng.normal(0, 0.5 * p.light_jitter, 3)
+        out.append(Lighting(direction=tuple(d / np.linalg.norm(d)),
+                            exposure=float(rng.uniform(1 - p.light_jitter, 1 + p.light_jitter))))
+    return out
 
 
 # --------------------------------------------------------------------------- the example
@@ -154,6 +207,7 @@ class ExampleScene:
     seed: int = 0
     stats: dict = field(default_factory=dict)
     room_half: float = ROOM_HALF
+    part_names: tuple = ("ground", "walls", "objects")
 
     @classmethod
     def at(cls, root) -> "ExampleScene":
@@ -169,7 +223,13 @@ class ExampleScene:
         sc.scene, sc.seed = meta.get("scene", "standard"), meta.get("seed", 0)
         sc.stats = meta.get("stats", {})
         sc.room_half = float(meta.get("room_half", ROOM_HALF))
+        sc.part_names = tuple(meta.get("part_names", sc.part_names))
         return sc
+
+    def face_parts(self):
+        """(F,) int8 part label of each GT mesh triangle (index into ``part_names``), or None."""
+        p = self.gt_dir / "face_parts.npy"
+        return np.load(p) if p.exists() else None
 
     def gt_cameras(self) -> dict[str, dict]:
         """Per image name: ``K`` (3, 3), ``cam_from_world`` (3, 4, GT frame), ``width``, ``height``."""
@@ -251,8 +311,8 @@ def build_example(out_dir, *, scene: str = "standard", seed: int = 0, overwrite:
     ----------
     out_dir : folder to write (see the module docstring for the layout). An existing
         complete example with the same scene and seed is reused unless ``overwrite``.
-    scene : ``"standard"`` (24 views, 640x480, full ring) or ``"tiny"`` (8 views,
-        320x240, 70 degree arc), see :data:`SCENES`.
+    scene : a name of :data:`SCENES`: ``"standard"`` (24 views, 640x480, full ring),
+        ``"tiny"`` (8 views, 320x240, 70 degree arc), or a benchmark kind.
     seed : scene layout and camera jitter; the images are a deterministic function of
         (scene, seed).
     num_threads : threads for feature extraction, matching and mapping.
@@ -292,16 +352,25 @@ def build_example(out_dir, *, scene: str = "standard", seed: int = 0, overwrite:
     import cv2
     import open3d as o3d
 
-    mesh = procedural_scene(seed, room_half=ROOM_HALF)
-    renderer = Renderer(mesh)
+    if p.kind == "room":
+        # the example room renders from its Open3D mesh, as it always has
+        mesh = procedural_scene(seed, room_half=ROOM_HALF)
+        scene_mesh = room_scene(seed, room_half=ROOM_HALF)
+        renderer = Renderer(mesh)
+    else:
+        scene_mesh = make_scene(p.kind, seed)
+        mesh = scene_mesh.to_open3d()
+        renderer = Renderer(scene_mesh)
     K = intrinsics(p)
     poses = camera_poses(p, seed)
-    meta = dict(scene=scene, seed=seed, room_half=ROOM_HALF, units="metres (GT frame, z up)",
-                depth="z-depth float32, 0 = miss", images={})
+    lights = view_lighting(p, seed)
+    meta = dict(scene=scene, kind=p.kind, seed=seed, room_half=ROOM_HALF, units="metres (GT frame, z up)",
+                depth="z-depth float32, 0 = miss", part_names=list(scene_mesh.part_names), images={})
+    np.save(gt_dir / "face_parts.npy", scene_mesh.parts)
     names = []
     for k, P in enumerate(poses):
         name = f"view_{k:03d}.png"
-        rgb, depth = renderer.render(K, P, p.width, p.height, supersample=p.supersample)
+        rgb, depth = renderer.render(K, P, p.width, p.height, supersample=p.supersample, lighting=lights[k])
         if not cv2.imwrite(str(image_dir / name), rgb[..., ::-1]):
             raise OSError(f"could not write {image_dir / name}")
         np.save(gt_dir / f"{name}.npy", depth)
@@ -336,7 +405,8 @@ def build_example(out_dir, *, scene: str = "standard", seed: int = 0, overwrite:
     tmp.replace(gt_dir / "cameras.json")
     logger.info("example in %s: %s", root, meta["stats"])
     return ExampleScene(root=root, sparse_dir=sparse_dir, image_dir=image_dir, gt_dir=gt_dir,
-                        gt_mesh=gt_dir / "mesh.ply", scene=scene, seed=seed, stats=meta["stats"])
+                        gt_mesh=gt_dir / "mesh.ply", scene=scene, seed=seed, stats=meta["stats"],
+                        part_names=tuple(scene_mesh.part_names))
 
 
 def run_example(out_dir, *, scene: str = "standard", seed: int = 0, evaluate: bool = True,

@@ -8,9 +8,15 @@ pixel centres at +0.5); depth is z-depth, float32, 0 = no surface.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-__all__ = ["Renderer", "look_at", "procedural_scene", "render_depth", "shade", "solid_noise"]
+__all__ = ["Lighting", "Renderer", "SceneMesh", "SCENE_KINDS", "look_at", "make_scene", "procedural_scene",
+           "render_depth", "shade", "solid_noise"]
+
+#: The default light direction (world frame, towards the light).
+LIGHT = (0.35, -0.45, 0.82)
 
 
 # --------------------------------------------------------------------------- texture
@@ -85,7 +91,25 @@ def solid_noise(points: np.ndarray, *, octaves: tuple[float, ...] = (1.5, 3.0, 6
     return total / norm
 
 
-def shade(points: np.ndarray, normals: np.ndarray, base_rgb: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class Lighting:
+    """One view's light: a directional light plus ambient, and the camera's exposure.
+
+    Attributes
+    ----------
+    direction : (3,) towards the light, world frame (normalised when used).
+    exposure : gain on the whole image (1 = as lit).
+    ambient, diffuse : the orientation-independent and the Lambertian parts of the light.
+    """
+
+    direction: tuple = LIGHT
+    exposure: float = 1.0
+    ambient: float = 0.55
+    diffuse: float = 0.45
+
+
+def shade(points: np.ndarray, normals: np.ndarray, base_rgb: np.ndarray, strength=None,
+          lighting: Lighting = Lighting()) -> np.ndarray:
     """View-independent shading: base colour x solid-noise texture x Lambert light.
 
     Parameters
@@ -93,6 +117,9 @@ def shade(points: np.ndarray, normals: np.ndarray, base_rgb: np.ndarray) -> np.n
     points : (N, 3) surface points, world frame, metres.
     normals : (N, 3) unit surface normals, world frame (either orientation).
     base_rgb : (N, 3) base colours in [0, 1].
+    strength : (N,) texture strength in [0, 1] (1 = the full high-contrast texture,
+        about 0.05 = a plain, weakly textured surface); None = 1.
+    lighting : :class:`Lighting` of the view.
 
     Returns
     -------
@@ -102,11 +129,15 @@ def shade(points: np.ndarray, normals: np.ndarray, base_rgb: np.ndarray) -> np.n
     # contrast stretch around the mean -> blob-like, high-contrast structure for SIFT
     lum = 1.0 / (1.0 + np.exp(-(n0 - 0.5) * 16.0))
     tint = solid_noise(points, octaves=(1.0, 2.5), salt=2)
-    albedo = base_rgb * (0.08 + 0.92 * lum[:, None]) * (0.75 + 0.5 * tint[:, None])
-    light = np.array([0.35, -0.45, 0.82])
-    light /= np.linalg.norm(light)
+    texture = (0.08 + 0.92 * lum[:, None]) * (0.75 + 0.5 * tint[:, None])
+    if strength is not None:
+        s = np.asarray(strength, dtype=np.float64)[:, None]
+        texture = (1.0 - s) * 0.55 + s * texture
+    albedo = base_rgb * texture
+    light = np.asarray(lighting.direction, dtype=np.float64)
+    light = light / np.linalg.norm(light)
     lambert = np.abs(normals @ light)
-    return np.clip(albedo * (0.55 + 0.45 * lambert[:, None]), 0.0, 1.0)
+    return np.clip(lighting.exposure * albedo * (lighting.ambient + lighting.diffuse * lambert[:, None]), 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------- scene
@@ -226,6 +257,238 @@ def procedural_scene(seed: int = 0, *, room_half: float = 4.5, wall_height: floa
 
 
 
+@dataclass
+class SceneMesh:
+    """A generated scene: a triangle mesh with materials and part labels (world frame, metres).
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64; triangles : (F, 3) int64.
+    colors : (V, 3) base colours in [0, 1].
+    strength : (V,) texture strength in [0, 1] (see :func:`shade`).
+    parts : (F,) int8 part label of each triangle, an index into ``part_names``.
+    part_names : names of the parts (e.g. "ground", "walls", "objects").
+    sky : rays that hit nothing see a sky gradient (outdoor scenes) instead of black.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colors: np.ndarray
+    strength: np.ndarray
+    parts: np.ndarray
+    part_names: tuple
+    sky: bool = False
+    info: dict = field(default_factory=dict)
+
+    def to_open3d(self):
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices),
+                                      o3d.utility.Vector3iVector(self.triangles.astype(np.int32)))
+        m.vertex_colors = o3d.utility.Vector3dVector(self.colors)
+        m.compute_triangle_normals()
+        return m
+
+
+class _Builder:
+    """Collects parts of a scene: geometry, base colour, texture strength, part label."""
+
+    def __init__(self, part_names: tuple):
+        self.part_names = part_names
+        self.items: list = []
+
+    def add(self, vt, color, part: str, strength: float = 1.0) -> None:
+        v, t = vt
+        self.items.append((np.asarray(v, float), np.asarray(t, np.int64), np.asarray(color, float),
+                           float(strength), self.part_names.index(part)))
+
+    def build(self, sky: bool = False, **info) -> SceneMesh:
+        V, F, C, S, P, off = [], [], [], [], [], 0
+        for v, t, c, st, part in self.items:
+            V.append(v)
+            F.append(t + off)
+            C.append(np.broadcast_to(c, v.shape))
+            S.append(np.full(len(v), st))
+            P.append(np.full(len(t), part, np.int8))
+            off += len(v)
+        return SceneMesh(np.concatenate(V), np.concatenate(F), np.concatenate(C), np.concatenate(S),
+                         np.concatenate(P), self.part_names, sky=sky, info=info)
+
+
+def _grid_quad(corners, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A planar quad split into n x n cells (so that per-vertex materials can vary)."""
+    c = np.asarray(corners, float)
+    u, v = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
+    P = ((1 - u)[..., None] * (1 - v)[..., None] * c[0] + u[..., None] * (1 - v)[..., None] * c[1]
+         + u[..., None] * v[..., None] * c[2] + (1 - u)[..., None] * v[..., None] * c[3]).reshape(-1, 3)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, cc, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return P, np.concatenate([np.stack([a, b, cc], 1), np.stack([a, cc, d], 1)])
+
+
+def _ring_wall(radius: float, height: float, segments: int) -> tuple[np.ndarray, np.ndarray]:
+    """A vertical cylindrical wall (no caps) around the z axis."""
+    ang = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    bottom = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(segments)], 1)
+    top = bottom + [0, 0, height]
+    V = np.concatenate([bottom, top])
+    k = np.arange(segments)
+    k1 = (k + 1) % segments
+    F = np.concatenate([np.stack([k, k1, segments + k1], 1), np.stack([k, segments + k1, segments + k], 1)])
+    return V, F
+
+
+#: Texture strength of a "weak-texture" surface (plain plaster, low-contrast ground): a
+#: few grey levels of contrast, where SIFT finds only a handful of features.
+WEAK = 0.15
+
+
+def room_scene(seed: int, *, weak: bool = False, room_half: float = 4.5, wall_height: float = 3.0) -> SceneMesh:
+    """The example's room (:func:`procedural_scene`) as a :class:`SceneMesh`.
+
+    With ``weak``, the walls are plain and the floor is a large low-contrast tiling (one
+    tile in four textured), while the objects keep their full texture.
+    """
+    o3d_mesh = procedural_scene(seed, room_half=room_half, wall_height=wall_height)
+    V = np.asarray(o3d_mesh.vertices)
+    F = np.asarray(o3d_mesh.triangles).astype(np.int64)
+    C = np.asarray(o3d_mesh.vertex_colors)
+    # the floor is the first 2 triangles, the walls the next 8 (see procedural_scene)
+    parts = np.full(len(F), 2, np.int8)
+    parts[:2], parts[2:10] = 0, 1
+    strength = np.ones(len(V))
+    if not weak:
+        return SceneMesh(V, F, C, strength, parts, ("ground", "walls", "objects"),
+                         info=dict(kind="room", room_half=room_half))
+    b = _Builder(("ground", "walls", "objects"))
+    a = room_half
+    n = 8
+    floor_v, floor_t = _grid_quad([[-a, -a, 0], [a, -a, 0], [a, a, 0], [-a, a, 0]], n)
+    # per-triangle tiles: weak everywhere but a checker of textured tiles (1 in 4)
+    cells = np.arange(len(floor_t)) % (n * n)
+    ci, cj = cells // n, cells % n
+    textured = (ci % 2 == 0) & (cj % 2 == 0)
+    for tri_mask, st in ((textured, 1.0), (~textured, WEAK)):
+        t = floor_t[tri_mask]
+        used = np.unique(t)
+        remap = -np.ones(len(floor_v), np.int64)
+        remap[used] = np.arange(len(used))
+        b.add((floor_v[used], remap[t]), C[0], "ground", st)
+    rng = np.random.default_rng(seed + 77)
+    for k, (p0, p1) in enumerate([((-a, -a), (a, -a)), ((a, -a), (a, a)), ((a, a), (-a, a)), ((-a, a), (-a, -a))]):
+        b.add(_quad([[*p0, 0], [*p1, 0], [*p1, wall_height], [*p0, wall_height]]),
+              _hsv_to_rgb(rng.uniform(), 0.25, 0.9), "walls", WEAK)
+    obj_f = F[10:]
+    used = np.unique(obj_f)
+    remap = -np.ones(len(V), np.int64)
+    remap[used] = np.arange(len(used))
+    obj_v, obj_t, obj_c = V[used], remap[obj_f], C[used]
+    scene = b.build(kind="weak_room", room_half=room_half)
+    off = len(scene.vertices)
+    return SceneMesh(np.concatenate([scene.vertices, obj_v]), np.concatenate([scene.triangles, obj_t + off]),
+                     np.concatenate([scene.colors, obj_c]), np.concatenate([scene.strength, np.ones(len(obj_v))]),
+                     np.concatenate([scene.parts, np.full(len(obj_t), 2, np.int8)]), scene.part_names,
+                     info=scene.info)
+
+
+def object_scene(seed: int) -> SceneMesh:
+    """An object group on a ground plane, seen from a ring, with a far background wall.
+
+    The group: a box, a sphere, a cylinder and a thin pole (6 cm wide: 2% of the group's
+    3 m width) on a textured ground; a cylindrical background wall at 8 m. Weak texture
+    covers the ground beyond 3 m and every other wall panel (more than 30% of the ground
+    and wall area).
+    """
+    rng = np.random.default_rng(seed)
+    b = _Builder(("ground", "walls", "objects"))
+    n = 12
+    g_v, g_t = _grid_quad([[-9, -9, 0], [9, -9, 0], [9, 9, 0], [-9, 9, 0]], n)
+    centres = g_v[g_t].mean(1)
+    inner = np.max(np.abs(centres[:, :2]), axis=1) < 3.2
+    ground_rgb = _hsv_to_rgb(rng.uniform(0.05, 0.12), 0.35, 0.85)
+    for tri_mask, st in ((inner, 1.0), (~inner, WEAK)):
+        t = g_t[tri_mask]
+        used = np.unique(t)
+        remap = -np.ones(len(g_v), np.int64)
+        remap[used] = np.arange(len(used))
+        b.add((g_v[used], remap[t]), ground_rgb, "ground", st)
+    segs = 48
+    w_v, w_t = _ring_wall(8.0, 4.0, segs)
+    panel = (np.arange(len(w_t)) % segs) // 4  # 12 panels of 4 segments
+    wall_rgb = _hsv_to_rgb(rng.uniform(), 0.3, 0.85)
+    for tri_mask, st in ((panel % 2 == 0, 1.0), (panel % 2 == 1, WEAK)):
+        t = w_t[tri_mask]
+        used = np.unique(t)
+        remap = -np.ones(len(w_v), np.int64)
+        remap[used] = np.arange(len(used))
+        b.add((w_v[used], remap[t]), wall_rgb, "walls", st)
+    yaw = rng.uniform(0, np.pi)
+    b.add(_box([0.8, 0.6, 0.7], [-0.7, 0.4, 0.35], yaw), _hsv_to_rgb(rng.uniform(), 0.6, 0.9), "objects")
+    b.add(_sphere(0.35, [0.6, 0.6, 0.35]), _hsv_to_rgb(rng.uniform(), 0.7, 0.95), "objects")
+    b.add(_cylinder(0.25, 1.0, [0.3, -0.7, 0.5]), _hsv_to_rgb(rng.uniform(), 0.6, 0.9), "objects")
+    b.add(_box([0.06, 0.06, 1.6], [-0.4, -0.5, 0.8], 0.3), _hsv_to_rgb(rng.uniform(), 0.7, 0.9), "objects")
+    return b.build(kind="object", pole_width=0.06)
+
+
+def street_scene(seed: int, length: float = 40.0) -> SceneMesh:
+    """An outdoor street: a road with pavements, facades on both sides, parked boxes,
+    posts and trees, and sky above (rays that miss see a sky gradient, depth 0).
+
+    The street runs along +x from x = -2; facades at y = +-6 m, 6-12 m high, with boxes
+    for balconies and recessed door frames; one facade in three is plain plaster (weak
+    texture).
+    """
+    rng = np.random.default_rng(seed)
+    b = _Builder(("ground", "facades", "objects"))
+    x0, x1, half = -2.0, length, 6.0
+    b.add(_grid_quad([[x0, -3.5, 0], [x1, -3.5, 0], [x1, 3.5, 0], [x0, 3.5, 0]], 8), [0.45, 0.45, 0.47],
+          "ground", 0.6)
+    for side in (-1, 1):
+        b.add(_grid_quad([[x0, side * 3.5, 0.12], [x1, side * 3.5, 0.12], [x1, side * half, 0.12],
+                          [x0, side * half, 0.12]], 8), [0.7, 0.65, 0.6], "ground", 1.0)
+        x = x0
+        k = 0
+        while x < x1:
+            w = rng.uniform(6.0, 10.0)
+            h = rng.uniform(6.0, 12.0)
+            xe = min(x + w, x1)
+            st = WEAK if k % 3 == 2 else 1.0
+            y = side * half
+            # facade hues stay off the sky's blues, so that a plain facade does not read as sky
+            b.add(_grid_quad([[x, y, 0], [xe, y, 0], [xe, y, h], [x, y, h]], 4),
+                  _hsv_to_rgb(rng.uniform(-0.1, 0.4) % 1.0, rng.uniform(0.2, 0.5), 0.85), "facades", st)
+            for _ in range(int(rng.integers(1, 4))):  # balconies
+                bx, bz = rng.uniform(x + 0.8, max(xe - 0.8, x + 0.9)), rng.uniform(2.5, max(h - 1.0, 2.6))
+                b.add(_box([1.4, 0.6, 0.25], [bx, y - side * 0.3, bz], 0.0), _hsv_to_rgb(rng.uniform(), 0.3, 0.8),
+                      "facades")
+            x, k = xe, k + 1
+        for _ in range(3):  # parked cars, posts, trees
+            cx = rng.uniform(2.0, x1 - 4.0)
+            b.add(_box([3.8, 1.7, 1.4], [cx, side * 2.6, 0.7], 0.0), _hsv_to_rgb(rng.uniform(), 0.7, 0.8), "objects")
+            px = rng.uniform(2.0, x1 - 2.0)
+            b.add(_cylinder(0.07, 3.5, [px, side * 3.9, 1.75]), [0.3, 0.3, 0.32], "objects")
+            tx = rng.uniform(3.0, x1 - 3.0)
+            b.add(_cylinder(0.15, 2.5, [tx, side * 4.6, 1.25]), [0.45, 0.3, 0.2], "objects")
+            b.add(_sphere(1.2, [tx, side * 4.6, 3.3]), [0.2, 0.55, 0.25], "objects")
+    return b.build(sky=True, kind="street", length=length)
+
+
+#: Scene kinds: name -> builder(seed) -> SceneMesh.
+SCENE_KINDS = {
+    "room": lambda seed: room_scene(seed),
+    "weak_room": lambda seed: room_scene(seed, weak=True),
+    "object": object_scene,
+    "street": street_scene,
+}
+
+
+def make_scene(kind: str, seed: int) -> SceneMesh:
+    """The scene of ``kind`` (:data:`SCENE_KINDS`) for ``seed``; deterministic."""
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"unknown scene kind {kind!r}; choose one of {sorted(SCENE_KINDS)}")
+    return SCENE_KINDS[kind](seed)
+
+
 def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """(3, 4) cam_from_world of a camera at ``center`` looking at ``target`` (world frame).
 
@@ -252,14 +515,19 @@ class Renderer:
 
     Parameters
     ----------
-    mesh : open3d.geometry.TriangleMesh (legacy) or trimesh.Trimesh, world frame.
-        Vertex colours (if any) are the base colour; grey otherwise.
+    mesh : :class:`SceneMesh`, open3d.geometry.TriangleMesh (legacy) or trimesh.Trimesh,
+        world frame. Vertex colours (if any) are the base colour; grey otherwise. A
+        SceneMesh also brings per-vertex texture strength and its sky.
     """
 
     def __init__(self, mesh):
         import open3d as o3d
 
-        if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh
+        self.strength, self.sky = None, False
+        if isinstance(mesh, SceneMesh):
+            V, F, C = mesh.vertices, mesh.triangles, mesh.colors
+            self.strength, self.sky = np.asarray(mesh.strength, np.float64), mesh.sky
+        elif hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh
             V = np.asarray(mesh.vertices, np.float64)
             F = np.asarray(mesh.faces, np.int64)
             try:
@@ -317,8 +585,9 @@ class Renderer:
                     point=point, hit=hit)
 
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int,
-               *, supersample: int = 2, background=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-        """Render a view; see :func:`render_depth`."""
+               *, supersample: int = 2, background=(0.0, 0.0, 0.0),
+               lighting: Lighting = Lighting()) -> tuple[np.ndarray, np.ndarray]:
+        """Render a view; see :func:`render_depth`. ``lighting`` is the view's light and exposure."""
         s = int(supersample)
         if s < 1:
             raise ValueError("supersample must be >= 1")
@@ -336,11 +605,29 @@ class Renderer:
         uv = sub["uv"][hit]
         w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
         base = np.einsum("nk,nkc->nc", w, self.colors[tri])
-        rgb[hit] = shade(sub["point"][hit], sub["normal"][hit], base)
-        rgb[~hit] = background
+        strength = None if self.strength is None else np.einsum("nk,nk->n", w, self.strength[tri])
+        rgb[hit] = shade(sub["point"][hit], sub["normal"][hit], base, strength, lighting)
+        if self.sky:
+            rgb[~hit] = self._sky(K, cam_from_world, offsets if s > 1 else np.array([[0.5, 0.5]]), width,
+                                  height)[~hit] * lighting.exposure
+        else:
+            rgb[~hit] = background
         rgb = rgb.mean(0)
         rgb8 = np.clip(np.round(255.0 * rgb), 0, 255).astype(np.uint8)
         return rgb8, depth
+
+
+    @staticmethod
+    def _sky(K, cam_from_world, offsets, width, height) -> np.ndarray:
+        """(S, H, W, 3) sky colour of each ray: a smooth gradient with the elevation."""
+        P = np.asarray(cam_from_world, np.float64)
+        cols, rows = np.meshgrid(np.arange(width), np.arange(height))
+        xs = cols[None] + offsets[:, 0, None, None]
+        ys = rows[None] + offsets[:, 1, None, None]
+        d = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1) @ P[:, :3]
+        elev = np.clip(d[..., 2] / np.linalg.norm(d, axis=-1), 0.0, 1.0)[..., None]
+        horizon, zenith = np.array([0.80, 0.86, 0.95]), np.array([0.35, 0.55, 0.90])
+        return horizon + (zenith - horizon) * np.sqrt(elev)
 
 
 def render_depth(mesh_or_scene, K: np.ndarray, cam_from_world: np.ndarray, width: int,

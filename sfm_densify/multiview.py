@@ -1,0 +1,627 @@
+"""Multi-view photometric depth: refine a view's depth against its neighbours' images.
+
+The stage takes a view's current depth (the aligned prior, or the refiner's output)
+and improves it where the other views' images say otherwise, on the CPU.
+
+Method
+------
+* **Source views.** For each view, the K best neighbours in the SfM model: many shared
+  points, and a median triangulation angle between ``min_angle`` and ``max_angle``
+  (:func:`select_sources`). Any registered view may serve as a source.
+* **Hypotheses as whole maps.** A hypothesis is a depth map of the view. The search
+  tests, per pixel, the current estimate, the current estimate scaled by a few factors
+  (refinement) and the current estimate shifted by a few pixels in 8 directions
+  (propagation: at a depth edge that interpolation smeared, the depth of the region a
+  few pixels away, on either side, is a candidate). A window's pixels each take their
+  own depth from the hypothesis map, so a window follows the surface's shape (slanted
+  floors) instead of being fronto-parallel.
+* **Cost.** Each source image is warped into the view through the hypothesis depth;
+  the normalised cross-correlation (NCC) over a square window is computed with box
+  filters (so a hypothesis map costs one warp per pixel and source, whatever the window
+  size). Per pixel, the cost is 1 - NCC averaged over the best 2 sources (occlusions),
+  plus a truncated prior term ``prior_weight * min(|log(d / d_prior)|, 0.1) / 0.1`` so
+  that without texture (reference window variance below ``min_texture``) the prior
+  wins, as in planar-prior PatchMatch (ACMP).
+* **Resolution.** The search runs at half the view's resolution; the result is brought
+  back to full resolution as a ratio to the full-resolution input depth, each pixel
+  taking the ratio of the half-resolution neighbour whose colour is closest to its own
+  (edges follow image edges).
+
+Outputs, per view: the refined depth and a photometric score in [0, 1] (the NCC of
+the chosen hypothesis, 0 where the window had no texture), which the fusion stage
+combines with the geometric consistency across views into the confidence map.
+
+Units: depth in the input depth's units; pixels of the undistorted view; poses
+``cam_from_world`` (COLMAP) in the same units as the depth.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numba as nb
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+_JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+@dataclass(frozen=True)
+class MultiViewParams:
+    """Settings of the photometric search (see the module docstring).
+
+    Attributes
+    ----------
+    window : side of the square NCC window of the sub-step refinement at the working
+        resolution, pixels of that resolution.
+    min_texture : reference window standard deviation (grey levels of 0-255) below which
+        a window counts as texture-less.
+    prior_weight : weight of the truncated prior term (cost units; the photometric cost
+        1 - NCC lies in [0, 2]).
+    best_k : sources averaged per pixel (the lowest costs).
+    min_valid : share of a window that must fall inside a source image.
+    min_ncc : a hypothesis replaces the current estimate only with at least this NCC, so
+        that without photometric evidence (unrelated images, blur) the input stays.
+    margin : a shifted or extra hypothesis (depth brought from elsewhere) replaces the kept
+        one only if its cost is lower by this much; scaled copies compete without it.
+    scale : working resolution of the search, a fraction of the view's.
+    round_scales : per search round, the factors the current estimate is scaled by.
+    round_shifts : per search round, the distances (pixels of the working resolution) the
+        current estimate is shifted by, in 8 directions.
+    round_windows : per search round, the NCC window (the first wider: fewer ambiguous
+        matches on smooth texture; the last narrower: depth edges placed more precisely).
+    subsample_steps : relative depth changes whose costs a parabola is fitted through after
+        the rounds, for precision below the rounds' steps (empty: off).
+    full_steps, full_window : the same at the view's full resolution, with that window
+        (empty: off).
+    full_edge_window : window of the full-resolution choice between the 4 nearest
+        half-resolution estimates.
+    """
+
+    window: int = 7
+    min_texture: float = 2.0
+    prior_weight: float = 0.05
+    best_k: int = 2
+    min_valid: float = 0.75
+    min_ncc: float = 0.3
+    margin: float = 0.02
+    scale: float = 0.5
+    round_scales: tuple = ((0.9, 0.95, 1.05, 1.1), (0.98, 0.99, 1.01, 1.02))
+    round_shifts: tuple = ((1, 3, 8), (1, 2))
+    round_windows: tuple = (7, 5)
+    subsample_steps: tuple = (-0.01, -0.005, 0.0, 0.005, 0.01)
+    full_steps: tuple = (-0.008, -0.004, 0.0, 0.004, 0.008)
+    full_window: int = 9
+    full_edge_window: int = 5
+
+
+@dataclass
+class SourceView:
+    """A neighbouring view as the search needs it.
+
+    Attributes
+    ----------
+    grey : (H, W) float32 grey image of the undistorted view, 0-255.
+    K : (3, 3) undistorted intrinsics, pixels.
+    cam_from_world : (3, 4) pose, the depth's units.
+    """
+
+    grey: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+
+
+@dataclass
+class MultiViewResult:
+    """Per-view output: ``depth`` (H, W) float32 (0 = none), ``score`` (H, W) float32
+    photometric score in [0, 1], ``timings`` (s) and ``info`` (counts)."""
+
+    depth: np.ndarray
+    score: np.ndarray
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+def to_grey(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W) float32 grey, 0-255 (Rec. 601 weights)."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    return (0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- source selection
+
+
+def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optional[list[int]] = None,
+                   min_angle_deg: float = 2.0, max_angle_deg: float = 45.0, min_shared: int = 10
+                   ) -> dict[int, list[int]]:
+    """The ``k`` best source views of each view, from the SfM model.
+
+    A pair's score is its number of shared points times an angle weight: the median
+    triangulation angle of the shared points (the angle at the point between the two
+    camera centres) counts fully between ``min_angle_deg`` and ``max_angle_deg``, less
+    below (down to 0 at half of it), and not at all above twice the maximum.
+
+    Parameters
+    ----------
+    rec : pycolmap.Reconstruction.
+    image_ids : the views that need sources.
+    k : sources per view.
+    candidates : the images that may serve as sources (default: every registered one).
+
+    Returns
+    -------
+    image id -> up to ``k`` source image ids, best first (ties by id).
+    """
+    from .geometry import camera_center
+
+    cand = set(candidates) if candidates is not None else {i for i, im in rec.images.items() if im.has_pose}
+    wanted = set(image_ids)
+    centers = {i: camera_center(np.asarray(rec.images[i].cam_from_world().matrix())) for i in cand | wanted}
+    pairs: dict[tuple[int, int], list] = {}
+    for p in rec.points3D.values():
+        ids = sorted({el.image_id for el in p.track.elements} & (cand | wanted))
+        if len(ids) < 2:
+            continue
+        X = np.asarray(p.xyz, dtype=np.float64)
+        for a in ids:
+            if a not in wanted:
+                continue
+            for b in ids:
+                if b != a and b in cand:
+                    pairs.setdefault((a, b), []).append(X)
+    out: dict[int, list[int]] = {i: [] for i in image_ids}
+    scored: dict[int, list] = {i: [] for i in image_ids}
+    for (a, b), pts in pairs.items():
+        if len(pts) < min_shared:
+            continue
+        P = np.asarray(pts)
+        va, vb = centers[a] - P, centers[b] - P
+        cosang = np.sum(va * vb, 1) / np.maximum(np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1), 1e-12)
+        ang = np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1))))
+        if ang < min_angle_deg:
+            w = max(0.0, (ang - 0.5 * min_angle_deg) / (0.5 * min_angle_deg))
+        elif ang > max_angle_deg:
+            w = max(0.0, 1.0 - (ang - max_angle_deg) / max_angle_deg)
+        else:
+            w = 1.0
+        if w > 0:
+            scored[a].append((-(len(pts) * w), b))
+    for a in image_ids:
+        out[a] = [b for _, b in sorted(scored[a])[:k]]
+    return out
+
+
+# ---------------------------------------------------------------------------- kernels
+
+
+@nb.njit(parallel=True, **_JIT)
+def _select(cost, ncc, hyp, prior, prior_weight, max_cost, margin, best_cost, best_depth, best_ncc):
+    """Keep, per pixel, the hypothesis with the lowest cost + truncated prior term; a later
+    hypothesis must beat the kept one by ``margin`` (the current estimate, tested first,
+    stays unless the images clearly prefer another), and one whose photometric cost exceeds
+    ``max_cost`` (too little evidence) is only taken where nothing was taken yet."""
+    h, w = cost.shape
+    for i in nb.prange(h):
+        for j in range(w):
+            d = hyp[i, j]
+            if not (d > 0.0):
+                continue
+            if cost[i, j] > max_cost and best_cost[i, j] < 1e30:
+                continue
+            p = prior[i, j]
+            pen = 0.0
+            if p > 0.0:
+                r = abs(math.log(d / p))
+                pen = prior_weight * min(r, 0.1) / 0.1
+            c = cost[i, j] + pen
+            m = margin if best_cost[i, j] < 1e30 else 0.0
+            if c + m < best_cost[i, j]:
+                best_cost[i, j] = c
+                best_depth[i, j] = d
+                best_ncc[i, j] = ncc[i, j]
+
+
+@nb.njit(parallel=True, **_JIT)
+def _parabola(costs, steps, current, valid_cost, out):
+    """Sub-step refinement: per pixel, the vertex of the parabola through the lowest of the
+    scaled copies current * (1 + steps[k]) and its two neighbours in ``steps`` (ascending),
+    when that minimum is inside the range and the costs carry evidence (< valid_cost)."""
+    n, h, w = costs.shape
+    for i in nb.prange(h):
+        for j in range(w):
+            b = current[i, j]
+            out[i, j] = b
+            if not (b > 0.0):
+                continue
+            kb = 0
+            for k in range(1, n):
+                if costs[k, i, j] < costs[kb, i, j]:
+                    kb = k
+            if kb == 0 or kb == n - 1 or costs[kb, i, j] >= valid_cost:
+                continue
+            x0, x1, x2 = steps[kb - 1], steps[kb], steps[kb + 1]
+            d0 = (costs[kb, i, j] - costs[kb - 1, i, j]) / (x1 - x0)
+            d1 = (costs[kb + 1, i, j] - costs[kb, i, j]) / (x2 - x1)
+            a = (d1 - d0) / (x2 - x0)
+            if a <= 0.0:
+                continue
+            xv = 0.5 * (x0 + x1) - d0 / (2.0 * a)  # vertex of the parabola (Newton form)
+            if x0 < xv < x2:
+                out[i, j] = b * (1.0 + xv)
+
+
+@nb.njit(parallel=True, **_JIT)
+def _neighbour_ratio(ratio_lo, base_hi, dy, dx, out):
+    """Full-resolution depth = base x the ratio of one of the 4 nearest half-resolution
+    pixels (offset dy, dx in {0, 1} from the one at or before the pixel)."""
+    H, W = base_hi.shape
+    h, w = ratio_lo.shape
+    for i in nb.prange(H):
+        for j in range(W):
+            b = base_hi[i, j]
+            y = (i + 0.5) * h / H - 0.5
+            x = (j + 0.5) * w / W - 0.5
+            yy = min(max(int(math.floor(y)), 0) + dy, h - 1)
+            xx = min(max(int(math.floor(x)), 0) + dx, w - 1)
+            r = ratio_lo[yy, xx]
+            out[i, j] = b * r if (b > 0.0 and 1e-3 < r < 1e3) else 0.0
+
+
+@nb.njit(parallel=True, **_JIT)
+def _upsample_ratio(ratio_lo, grey_lo, grey_hi, base_hi, out):
+    """Full-resolution depth = base x the ratio of the half-resolution neighbour (of the 4
+    nearest) whose grey value is closest to the pixel's own (joint-bilateral selection)."""
+    H, W = base_hi.shape
+    h, w = ratio_lo.shape
+    for i in nb.prange(H):
+        for j in range(W):
+            b = base_hi[i, j]
+            if not (b > 0.0):
+                out[i, j] = 0.0
+                continue
+            y = (i + 0.5) * h / H - 0.5
+            x = (j + 0.5) * w / W - 0.5
+            y0 = min(max(int(math.floor(y)), 0), h - 1)
+            x0 = min(max(int(math.floor(x)), 0), w - 1)
+            g = grey_hi[i, j]
+            best = 1e30
+            r_best = 0.0
+            for dy in range(2):
+                for dx in range(2):
+                    yy = min(y0 + dy, h - 1)
+                    xx = min(x0 + dx, w - 1)
+                    r = ratio_lo[yy, xx]
+                    if not (1e-3 < r < 1e3):  # a factor of 1000 between neighbours: not a depth
+                        continue
+                    dist = abs(grey_lo[yy, xx] - g) + 2.0 * (abs(yy - y) + abs(xx - x))
+                    if dist < best:
+                        best = dist
+                        r_best = r
+            out[i, j] = b * r_best if r_best > 0.0 else 0.0
+
+
+# ---------------------------------------------------------------------------- search
+
+
+@nb.njit(parallel=True, **_JIT)
+def _warp_products(depth, fx, fy, cx, cy, M, e, src, ref, out):
+    """Sample ``src`` at the projection of every pixel of ``depth``; out[0..3] = the sample S,
+    S * S, S * ref and the validity (1 inside the source and in front of it).
+
+    Pixel (i, j) has its centre at ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy) on the
+    normalised image plane; its 3D point d * ray maps to the source by x = M @ X + e
+    (M = K_s R, e = K_s t); bilinear sampling at x - 0.5 (COLMAP pixel centres).
+    """
+    h, w = depth.shape
+    hs, ws = src.shape
+    for i in nb.prange(h):
+        yv = (i + 0.5 - cy) / fy
+        for j in range(w):
+            out[0, i, j] = 0.0
+            out[1, i, j] = 0.0
+            out[2, i, j] = 0.0
+            out[3, i, j] = 0.0
+            d = depth[i, j]
+            if not (d > 0.0):
+                continue
+            xv = (j + 0.5 - cx) / fx
+            X0, X1, X2 = xv * d, yv * d, d
+            u = M[0, 0] * X0 + M[0, 1] * X1 + M[0, 2] * X2 + e[0]
+            v = M[1, 0] * X0 + M[1, 1] * X1 + M[1, 2] * X2 + e[1]
+            z = M[2, 0] * X0 + M[2, 1] * X1 + M[2, 2] * X2 + e[2]
+            if not (z > 1e-9):
+                continue
+            u = u / z - 0.5
+            v = v / z - 0.5
+            if u < 0.0 or v < 0.0 or u > ws - 1.001 or v > hs - 1.001:
+                continue
+            u0 = int(u)
+            v0 = int(v)
+            a = u - u0
+            b = v - v0
+            S = ((1 - a) * (1 - b) * src[v0, u0] + a * (1 - b) * src[v0, u0 + 1]
+                 + (1 - a) * b * src[v0 + 1, u0] + a * b * src[v0 + 1, u0 + 1])
+            out[0, i, j] = S
+            out[1, i, j] = S * S
+            out[2, i, j] = S * ref[i, j]
+            out[3, i, j] = 1.0
+
+
+@nb.njit(parallel=True, **_JIT)
+def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, out_cost, out_ncc, textured):
+    """Per-pixel photometric cost from the box means of each source.
+
+    sums : (n_src, 4, h, w) window means of S, S*S, S*ref and the validity mask.
+    out_cost : the mean of the ``best_k`` lowest (1 - NCC); 1.5 when fewer than that many
+    sources see enough of the window (or the window leaves the image): no reliable
+    evidence; 1.0 where the reference window is texture-less (no information).
+    out_ncc : the matching mean NCC (0 without evidence).
+    """
+    n_src = sums.shape[0]
+    h, w = mean_r.shape
+    k = min(best_k, n_src)
+    for i in nb.prange(h):
+        c = np.empty(n_src)
+        for j in range(w):
+            tex = var_r[i, j] >= min_var
+            textured[i, j] = tex
+            if i < border or j < border or i >= h - border or j >= w - border:
+                out_cost[i, j] = 1.5
+                out_ncc[i, j] = 0.0
+                continue
+            if not tex:
+                out_cost[i, j] = 1.0
+                out_ncc[i, j] = 0.0
+                continue
+            for s in range(n_src):
+                vm = sums[s, 3, i, j]
+                c[s] = 1.5
+                if vm < min_valid:
+                    continue
+                ms = sums[s, 0, i, j] / vm
+                vs = sums[s, 1, i, j] / vm - ms * ms
+                cov = sums[s, 2, i, j] / vm - ms * mean_r[i, j]
+                if vs <= 1e-6:
+                    continue
+                ncc = cov / math.sqrt(vs * var_r[i, j])
+                c[s] = 1.0 - min(1.0, max(-1.0, ncc))
+            # insertion sort of the few per-source costs (np.sort allocates per call)
+            for a in range(1, n_src):
+                v = c[a]
+                b = a - 1
+                while b >= 0 and c[b] > v:
+                    c[b + 1] = c[b]
+                    b -= 1
+                c[b + 1] = v
+            if c[k - 1] >= 1.5:
+                out_cost[i, j] = 1.5
+                out_ncc[i, j] = 0.0
+                continue
+            acc = 0.0
+            for s in range(k):
+                acc += c[s]
+            acc /= k
+            out_cost[i, j] = acc
+            out_ncc[i, j] = max(0.0, 1.0 - acc)
+
+
+class _Level:
+    """The view and its sources at one resolution, with the reference window statistics."""
+
+    def __init__(self, ref_grey: np.ndarray, K: np.ndarray, sources: list[SourceView], rel_poses: list,
+                 scale: float, window: int):
+        H, W = ref_grey.shape
+        self.h, self.w = max(1, int(round(H * scale))), max(1, int(round(W * scale)))
+        sx, sy = self.w / W, self.h / H
+        self.fx, self.fy = K[0, 0] * sx, K[1, 1] * sy
+        self.cx, self.cy = K[0, 2] * sx, K[1, 2] * sy
+        self.ref = _resize(ref_grey, (self.h, self.w))
+        self._stats: dict[int, tuple] = {}
+        self.set_window(window)
+        self.src = []
+        for s, (R, t) in zip(sources, rel_poses):
+            Hs, Ws = s.grey.shape
+            hs, ws = max(1, int(round(Hs * scale))), max(1, int(round(Ws * scale)))
+            Ks = s.K.copy()
+            Ks[0] *= ws / Ws
+            Ks[1] *= hs / Hs
+            self.src.append((_resize(s.grey, (hs, ws)), (Ks @ R).astype(np.float64), (Ks @ t).astype(np.float64)))
+        n = len(self.src)
+        self.products = np.zeros((4, self.h, self.w), np.float32)
+        self.sums = np.zeros((n, 4, self.h, self.w), np.float32)
+
+    def set_window(self, window: int) -> None:
+        """Use a ``window`` x ``window`` NCC window (reference statistics cached per size)."""
+        import cv2
+
+        self.ksize = (window, window)
+        if window not in self._stats:
+            box = lambda a: cv2.boxFilter(a, cv2.CV_32F, self.ksize, normalize=True,  # noqa: E731
+                                          borderType=cv2.BORDER_REFLECT)
+            mean_r = box(self.ref)
+            var_r = np.maximum(box(self.ref * self.ref) - mean_r ** 2, 0.0).astype(np.float32)
+            self._stats[window] = (mean_r, var_r)
+        self.mean_r, self.var_r = self._stats[window]
+
+    def evaluate(self, hyp: np.ndarray, params: MultiViewParams, cost: np.ndarray, ncc: np.ndarray,
+                 textured: np.ndarray) -> None:
+        import cv2
+
+        for s, (img, M, e) in enumerate(self.src):
+            _warp_products(hyp, self.fx, self.fy, self.cx, self.cy, M, e, img, self.ref, self.products)
+            for k in range(4):  # window means, OpenCV's running box filter
+                cv2.boxFilter(self.products[k], cv2.CV_32F, self.ksize, dst=self.sums[s, k], normalize=True,
+                              borderType=cv2.BORDER_REFLECT)
+        _cost(self.mean_r, self.var_r, self.sums, params.best_k, params.min_valid, params.min_texture ** 2,
+              self.ksize[0] // 2, cost, ncc, textured)
+
+
+
+def _resize(a: np.ndarray, size: tuple) -> np.ndarray:
+    import cv2
+
+    if a.shape == tuple(size):
+        return np.ascontiguousarray(a, dtype=np.float32)
+    interp = cv2.INTER_AREA if size[0] < a.shape[0] else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(a, dtype=np.float32), (size[1], size[0]), interpolation=interp)
+
+
+def _resize_depth(d: np.ndarray, size: tuple) -> np.ndarray:
+    """Nearest-neighbour resize of a depth map (no mixing across depth edges)."""
+    import cv2
+
+    if d.shape == tuple(size):
+        return np.ascontiguousarray(d, dtype=np.float32)
+    return cv2.resize(np.ascontiguousarray(d, dtype=np.float32), (size[1], size[0]),
+                      interpolation=cv2.INTER_NEAREST)
+
+
+_DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
+def _shifted(d: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """d moved by (dy, dx): out[i, j] = d[i + dy, j + dx] (0 outside)."""
+    out = np.zeros_like(d)
+    h, w = d.shape
+    ys, ye = max(0, -dy), min(h, h - dy)
+    xs, xe = max(0, -dx), min(w, w - dx)
+    if ys < ye and xs < xe:
+        out[ys:ye, xs:xe] = d[ys + dy:ye + dy, xs + dx:xe + dx]
+    return out
+
+
+def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiViewParams,
+            extra: tuple = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Winner-take-all over hypothesis maps built from the current estimate, one round per
+    entry of ``params.round_scales``; ``extra`` maps are tested in the first round too."""
+    h, w = level.h, level.w
+    cost = np.empty((h, w), np.float32)
+    ncc = np.empty((h, w), np.float32)
+    textured = np.empty((h, w), np.bool_)
+    current = init.astype(np.float32)
+    best_ncc = np.zeros((h, w), np.float32)
+    for r, (scales, shifts, window) in enumerate(zip(params.round_scales, params.round_shifts,
+                                                     params.round_windows)):
+        level.set_window(window)
+        best_cost = np.full((h, w), np.inf, np.float32)
+        best_depth = current.copy()
+        # scaled copies refine the estimate in place; shifted copies and the extra maps bring
+        # depths from elsewhere and must beat the kept hypothesis by the margin
+        hyps = [(current, 0.0)] + [(current * np.float32(s), 0.0) for s in scales]
+        hyps += [(_shifted(current, dy * k, dx * k), params.margin) for k in shifts for dy, dx in _DIRECTIONS]
+        if r == 0:
+            hyps += [(e, params.margin) for e in extra]
+        for hyp, margin in hyps:
+            level.evaluate(hyp, params, cost, ncc, textured)
+            _select(cost, ncc, hyp, prior, params.prior_weight, 1.0 - params.min_ncc, margin, best_cost,
+                    best_depth, best_ncc)
+        current = best_depth
+    if params.subsample_steps:
+        # sub-step precision: a parabola through the costs of small scale changes
+        level.set_window(params.window)
+        steps = np.asarray(params.subsample_steps, dtype=np.float64)
+        costs = np.empty((len(steps), h, w), np.float32)
+        for k, st in enumerate(steps):
+            level.evaluate(current * np.float32(1.0 + st), params, costs[k], ncc, textured)
+        refined = np.empty((h, w), np.float32)
+        _parabola(costs, steps, current, 1.0 - params.min_ncc, refined)
+        current = refined
+    return current, best_ncc, textured
+
+
+def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                 sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
+                 sparse_depth: Optional[np.ndarray] = None) -> MultiViewResult:
+    """Photometric refinement of one view's depth against its source views.
+
+    Parameters
+    ----------
+    ref_rgb : (H, W, 3) uint8 RGB of the undistorted view.
+    depth : (H, W) float32 current depth (camera z), 0 = none; it is also the prior.
+    sparse_depth : (H, W) the view's SfM depth (0 = none), optional: the depth of the
+        nearest SfM point (and of the points a few pixels away) becomes a hypothesis, so
+        that thin structures between points of the background can be found.
+    K : (3, 3) undistorted intrinsics, pixels. cam_from_world : (3, 4) pose.
+    sources : the source views (any sizes and intrinsics), poses in the depth's units.
+    params : :class:`MultiViewParams`.
+
+    Returns
+    -------
+    :class:`MultiViewResult`; with no source the input depth comes back unchanged and
+    the score is 0.
+    """
+    t0 = time.perf_counter()
+    depth = np.asarray(depth, dtype=np.float32)
+    H, W = depth.shape
+    if not sources:
+        return MultiViewResult(depth.copy(), np.zeros((H, W), np.float32), info={"sources": 0})
+    grey = to_grey(ref_rgb)
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    rel = []
+    for s in sources:
+        Ts = np.asarray(s.cam_from_world, dtype=np.float64)
+        R = Ts[:, :3] @ T[:, :3].T  # source from view
+        t = Ts[:, 3] - R @ T[:, 3]
+        rel.append((R, t))
+    timings = {}
+    half = _Level(grey, K, sources, rel, params.scale, params.window)
+    prior_h = _resize_depth(depth, (half.h, half.w))
+    extra = []
+    if sparse_depth is not None and np.any(sparse_depth > 0):
+        from .priors import nearest_fill
+
+        known = np.isfinite(sparse_depth) & (sparse_depth > 0)
+        nearest = _resize_depth(np.where(depth > 0, nearest_fill(sparse_depth, known), 0).astype(np.float32),
+                                (half.h, half.w))
+        extra = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]
+    d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
+    timings["search"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where((prior_h > 0) & (d_h > 0), d_h / prior_h, 0.0).astype(np.float32)
+    out = np.empty((H, W), np.float32)
+    _upsample_ratio(ratio, half.ref, grey, depth, out)
+    import cv2
+
+    timings["upsample"] = time.perf_counter() - t1
+    if params.full_steps:
+        t1 = time.perf_counter()
+        full = _Level(grey, K, sources, rel, 1.0, params.full_edge_window)
+        # full resolution, first: each pixel may take the ratio of any of its 4 nearest
+        # half-resolution pixels, whichever the images prefer (depth edges to the pixel,
+        # with a small window so that they do not fatten)
+        cost_f = np.empty((H, W), np.float32)
+        ncc_f = np.empty((H, W), np.float32)
+        tex_f = np.empty((H, W), np.bool_)
+        best_cost = np.full((H, W), np.inf, np.float32)
+        best_depth = out.copy()
+        best_ncc = np.zeros((H, W), np.float32)
+        cand = np.empty((H, W), np.float32)
+        for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+            _neighbour_ratio(ratio, depth, dy, dx, cand)
+            full.evaluate(cand, params, cost_f, ncc_f, tex_f)
+            _select(cost_f, ncc_f, cand, depth, params.prior_weight, 1.0 - params.min_ncc, 0.0, best_cost,
+                    best_depth, best_ncc)
+        out = best_depth
+        # then the same parabola through small scale changes, for precision
+        full.set_window(params.full_window)
+        steps = np.asarray(params.full_steps, dtype=np.float64)
+        costs = np.empty((len(steps), H, W), np.float32)
+        for k, st in enumerate(steps):
+            full.evaluate(out * np.float32(1.0 + st), params, costs[k], ncc_f, tex_f)
+        refined = np.empty((H, W), np.float32)
+        _parabola(costs, steps, out, 1.0 - params.min_ncc, refined)
+        out = refined
+        timings["full"] = time.perf_counter() - t1
+    score = cv2.resize(np.where(textured_h, ncc_h, 0.0).astype(np.float32), (W, H),
+                       interpolation=cv2.INTER_NEAREST)
+    score[out <= 0] = 0.0
+    timings["total"] = time.perf_counter() - t0
+    return MultiViewResult(out, score, timings=timings,
+                           info={"sources": len(sources), "textured_share": float(textured_h.mean())})
+

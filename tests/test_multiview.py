@@ -1,0 +1,130 @@
+"""The multi-view photometric stage and the fusion checks, against known geometry."""
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+import sfm_densify
+from helpers.planes import quad, render_views, scene
+from sfm_densify.fusion import FilterRule, check_view
+from sfm_densify.multiview import SourceView, refine_depth, to_grey
+from sfm_densify.report import read_view_records
+
+CENTERS = ([-0.35, 0.0, 0.0], [0.0, 0.0, 0.0], [0.35, 0.05, 0.0])
+
+
+def _sources(views, ref):
+    return [SourceView(to_grey(v.rgb), v.K, v.cam_from_world) for k, v in enumerate(views) if k != ref]
+
+
+def _inner(a, margin=32):
+    return a[margin:-margin, margin:-margin]
+
+
+def test_a_textured_plane_whose_prior_is_off_by_10_percent_is_corrected():
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    ref = views[1]
+    prior = ref.depth * np.float32(1.1)
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    err = np.abs(_inner(res.depth) / _inner(ref.depth) - 1)
+    assert np.median(err) < 0.005 and np.percentile(err, 90) < 0.01
+    assert np.median(_inner(res.score)) > 0.8  # the images agree at the found depth
+    assert res.info["sources"] == 2
+
+
+def test_a_textureless_plane_keeps_its_prior():
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0, strength=0.0)), CENTERS)
+    ref = views[1]
+    assert to_grey(ref.rgb).std() < 1.0  # truly plain
+    prior = ref.depth * np.float32(1.1)
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    np.testing.assert_array_equal(res.depth, prior)
+    assert np.all(res.score == 0)
+
+
+def test_a_smeared_depth_edge_between_two_textured_planes_moves_to_the_true_edge():
+    near = quad(-8, 0.0, -6, 6, 4.0, color=(0.8, 0.5, 0.4))
+    far = quad(-8, 8, -6, 6, 6.5, color=(0.4, 0.6, 0.8))
+    # three sources around the view, so that each side of the edge is seen unoccluded by two
+    views = render_views(scene(near, far), CENTERS + ([0.0, 0.3, 0.0],))
+    ref = views[1]
+    gt = ref.depth
+    H, W = gt.shape
+    edge = int(np.argmax(gt[H // 2] > 5.0))  # first column of the far plane
+    assert 120 < edge < 200
+    # the prior: the two planes joined by a linear ramp 30 px wide across the edge, as a
+    # triangulation between points on either side would make it
+    prior = gt.copy()
+    a, b = edge - 15, edge + 15
+    ramp = np.linspace(0.0, 1.0, b - a)[None, :]
+    prior[:, a:b] = (1 - ramp) * gt[:, a - 1:a] + ramp * gt[:, b:b + 1]
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    rows = range(20, H - 20)
+    found = np.array([np.argmax(res.depth[r] > 5.25) for r in rows])
+    true = np.array([np.argmax(gt[r] > 5.25) for r in rows])
+    assert np.mean(np.abs(found - true) <= 2) > 0.9
+    assert np.median(np.abs(found - true)) <= 1
+    # and away from the edge the planes are where they were
+    assert np.median(np.abs(res.depth[:, 20:a - 10] / gt[:, 20:a - 10] - 1)) < 0.002
+
+
+def test_sources_of_other_sizes_and_intrinsics_work():
+    mesh = scene(quad(-8, 8, -6, 6, 5.0))
+    views = render_views(mesh, CENTERS[:2])
+    big = render_views(mesh, [CENTERS[2]], width=640, height=480, focal=640.0)[0]
+    ref = views[1]
+    srcs = [SourceView(to_grey(views[0].rgb), views[0].K, views[0].cam_from_world),
+            SourceView(to_grey(big.rgb), big.K, big.cam_from_world)]
+    res = refine_depth(ref.rgb, ref.depth * np.float32(0.92), ref.K, ref.cam_from_world, srcs)
+    assert np.median(np.abs(_inner(res.depth) / _inner(ref.depth) - 1)) < 0.005
+
+
+def test_the_geometric_check_rejects_a_view_whose_depth_is_wrong():
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS + ([0.0, 0.3, 0.0],))
+    rule = FilterRule(min_support=1, visibility=True)
+    good = views[1]
+    others = [(v.depth, v.K, v.cam_from_world) for k, v in enumerate(views) if k != 1]
+    ok = check_view(good.depth, good.K, good.cam_from_world, others, rule)
+    assert ok.stats["kept"] > 0.9
+    assert np.median(ok.confidence[good.depth > 0]) >= 0.5
+    for factor in (0.8, 1.25):  # in front of the true surface (seen through), and behind it
+        bad = check_view(good.depth * np.float32(factor), good.K, good.cam_from_world, others, rule)
+        assert bad.stats["kept"] < 0.05 and bad.stats["supported"] < 0.05
+        assert np.all(bad.confidence[bad.depth == 0] == 0)
+
+
+def test_a_view_without_usable_neighbours_keeps_its_prior_with_the_reason(tmp_path):
+    from scenes import plane_project
+
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4)
+    # a fifth image that shares no SfM point with the others: its own points, far away
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    R = np.eye(3)
+    t = np.array([40.0, 0.0, 0.0])
+    cam = rec.cameras[1]
+    rng = np.random.default_rng(1)
+    X = np.stack([rng.uniform(-2, 2, 60) - 40.0, rng.uniform(-1.5, 1.5, 60), np.full(60, 5.0)], 1)
+    xy = np.asarray(cam.img_from_cam((X + t) @ R.T))
+    im = pycolmap.Image(name="lonely.png", camera_id=1, image_id=99,
+                        points2D=pycolmap.Point2DList([pycolmap.Point2D(q) for q in xy]))
+    rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    for k in range(len(X)):
+        tr = pycolmap.Track()
+        tr.add_element(99, k)
+        rec.add_point3D(X[k], tr)
+    rec.write_binary(str(p.sparse_dir))
+    import shutil
+    shutil.copy(p.image_dir / p.names[0], p.image_dir / "lonely.png")
+    res = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", progress=False, mesh=False)
+    fast = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "fast", preset="fast", progress=False,
+                               mesh=False)
+    rec_lonely = read_view_records(tmp_path / "out" / "views.jsonl")["lonely.png"]
+    assert rec_lonely.status == "done" and rec_lonely.multiview["sources"] == []
+    assert "no usable neighbouring view" in rec_lonely.multiview["note"]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert "no usable neighbouring view" in report["depth"]["multiview_notes"]["lonely.png"]
+    np.testing.assert_array_equal(np.load(res.depth_path("lonely.png")), np.load(fast.depth_path("lonely.png")))
+    # the other views did get sources
+    assert all(len(r.multiview["sources"]) >= 2 for n, r in res.views.items() if n != "lonely.png")
