@@ -238,7 +238,7 @@ def test_truncated_text_model_is_refused(tmp_path):
 
 def test_changed_inputs_recompute_the_views_they_affect(plane, tmp_path, caplog):
     out = tmp_path / "out"
-    a = _densify(plane, out)
+    a = _densify(plane, out, preset="fast")
     d0 = {n: np.load(a.depth_path(n)) for n in plane.names}
     # the same model rescaled by 2, written at the same path
     rec = pycolmap.Reconstruction(str(plane.sparse_dir))
@@ -249,15 +249,13 @@ def test_changed_inputs_recompute_the_views_they_affect(plane, tmp_path, caplog)
         rec.frames[im.frame_id].rig_from_world = pycolmap.Rigid3d(T.rotation, T.translation * 2)
     rec.write_binary(str(plane.sparse_dir))
     with caplog.at_level("WARNING"):
-        b = _densify(plane, out)
+        b = _densify(plane, out, preset="fast")
     assert b.report["depth"]["resumed"] == 0
     assert sum("recomputing" in m and "changed" in m for m in caplog.messages) == len(plane.names)
     for n in plane.names:
         d1 = np.load(b.depth_path(n))
         m = (d0[n] > 0) & (d1 > 0)
-        # the same depth, doubled (the multi-view stage may pick another of two near-tied
-        # hypotheses at a few pixels after the rounding of the rescaled model)
-        assert np.mean(np.abs(d1[m] / (2 * d0[n][m]) - 1) < 1e-3) > 0.99
+        np.testing.assert_allclose(d1[m], 2 * d0[n][m], rtol=1e-3)
     # the PNGs decode to the new depth with the new scale
     import cv2
     unit = json.loads((out / "depth" / "png_scale.json").read_text())["depth_unit"]
@@ -268,10 +266,20 @@ def test_changed_inputs_recompute_the_views_they_affect(plane, tmp_path, caplog)
     os.utime(plane.image_dir / plane.names[2], ns=(1, 1))
     caplog.clear()
     with caplog.at_level("WARNING"):
-        c = _densify(plane, out)
+        c = _densify(plane, out, preset="fast")
     assert c.report["depth"]["resumed"] == len(plane.names) - 1
     assert [m for m in caplog.messages if "recomputing" in m] == [
         f"recomputing {plane.names[2]}: its image changed since the previous run"]
+    # with the multi-view stage, the views that use that image as a source are redone too
+    out2 = tmp_path / "out2"
+    _densify(plane, out2)
+    os.utime(plane.image_dir / plane.names[2], ns=(2, 2))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        _densify(plane, out2)
+    msgs = [m for m in caplog.messages if "recomputing" in m]
+    assert f"recomputing {plane.names[2]}: its image changed since the previous run" in msgs
+    assert any("its sources changed" in m for m in msgs)
 
 
 @pytest.mark.parametrize("damage", ["truncate", "shape", "dtype", "nan"])
