@@ -20,9 +20,11 @@ Interface
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal, Protocol, runtime_checkable
 
+import numba as nb
 import numpy as np
 
 logger = logging.getLogger(__name__)
@@ -86,8 +88,42 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
 
 
+@nb.njit(cache=True, nogil=True)
+def _rasterize_triangles(simplices, uv, values, out):
+    """Barycentric interpolation of ``values`` over each triangle, at the pixel centres
+    inside it (COLMAP convention: pixel (i, j) has its centre at (j + 0.5, i + 0.5)).
+    A pixel on an edge shared by two triangles gets the same value from either."""
+    H, W = out.shape
+    for t in range(simplices.shape[0]):
+        a, b, c = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+        xa, ya = uv[a, 0], uv[a, 1]
+        xb, yb = uv[b, 0], uv[b, 1]
+        xc, yc = uv[c, 0], uv[c, 1]
+        det = (yb - yc) * (xa - xc) + (xc - xb) * (ya - yc)
+        if det == 0.0:
+            continue
+        j0 = max(0, int(math.ceil(min(xa, xb, xc) - 0.5)))
+        j1 = min(W - 1, int(math.floor(max(xa, xb, xc) - 0.5)))
+        i0 = max(0, int(math.ceil(min(ya, yb, yc) - 0.5)))
+        i1 = min(H - 1, int(math.floor(max(ya, yb, yc) - 0.5)))
+        va, vb, vc = values[a], values[b], values[c]
+        tol = -1e-12
+        for i in range(i0, i1 + 1):
+            py = i + 0.5
+            for j in range(j0, j1 + 1):
+                px = j + 0.5
+                l1 = ((yb - yc) * (px - xc) + (xc - xb) * (py - yc)) / det
+                l2 = ((yc - ya) * (px - xc) + (xa - xc) * (py - yc)) / det
+                l3 = 1.0 - l1 - l2
+                if l1 >= tol and l2 >= tol and l3 >= tol:
+                    out[i, j] = l1 * va + l2 * vb + l3 * vc
+
+
 def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int) -> np.ndarray:
     """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
+
+    The triangles are rasterised (numba): each pixel centre inside a triangle takes the
+    barycentric blend of its vertices' values.
 
     Parameters
     ----------
@@ -105,20 +141,13 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     out = np.full((height, width), np.nan)
     if len(uv) < 3:
         return out
+    uv = np.ascontiguousarray(uv, dtype=np.float64)
     try:
         tri = Delaunay(uv)
     except QhullError:  # all points on one line
         return out
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    xy = np.stack([u.ravel(), v.ravel()], axis=1)
-    simplex = tri.find_simplex(xy)
-    inside = simplex >= 0
-    s = simplex[inside]
-    T = tri.transform[s]
-    b2 = np.einsum("nij,nj->ni", T[:, :2], xy[inside] - T[:, 2])
-    bary = np.concatenate([b2, 1 - b2.sum(1, keepdims=True)], axis=1)
-    vals = values[tri.simplices[s]]
-    out.ravel()[np.flatnonzero(inside)] = np.sum(bary * vals, axis=1)
+    _rasterize_triangles(np.ascontiguousarray(tri.simplices, dtype=np.int64), uv,
+                         np.ascontiguousarray(values, dtype=np.float64), out)
     return out
 
 

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pycolmap
-import pytest
 
 import sfm_densify
 from helpers.planes import quad, render_views, scene

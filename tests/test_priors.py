@@ -59,3 +59,35 @@ def test_prior_invalid_pixels_stay_out():
         PriorOutput(vals, "normals", valid)
     with pytest.raises(ValueError, match="no sparse depth"):
         PlanarPrior().predict(np.zeros((H, W, 3), np.uint8), np.zeros((H, W)))
+
+
+def _point_location_interpolation(uv, values, H, W):
+    """The reference: scipy's point location (Delaunay.find_simplex) and barycentric weights."""
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(uv)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    xy = np.stack([u.ravel(), v.ravel()], axis=1)
+    s = tri.find_simplex(xy)
+    inside = s >= 0
+    T = tri.transform[s[inside]]
+    b2 = np.einsum("nij,nj->ni", T[:, :2], xy[inside] - T[:, 2])
+    bary = np.concatenate([b2, 1 - b2.sum(1, keepdims=True)], axis=1)
+    out = np.full(H * W, np.nan)
+    out[np.flatnonzero(inside)] = np.sum(bary * values[tri.simplices[s[inside]]], axis=1)
+    return out.reshape(H, W)
+
+
+@pytest.mark.parametrize("n", [3, 50, 2000, 20000])
+def test_rasterised_interpolation_equals_point_location(n):
+    from sfm_densify.priors import planar_interpolation
+
+    H, W = 480, 640
+    rng = np.random.default_rng(n)
+    uv = rng.uniform([0, 0], [W, H], (n, 2))
+    values = rng.uniform(1.0, 10.0, n)
+    ref = _point_location_interpolation(uv, values, H, W)
+    out = planar_interpolation(uv, values, H, W)
+    np.testing.assert_array_equal(np.isnan(out), np.isnan(ref))
+    m = ~np.isnan(ref)
+    np.testing.assert_allclose(out[m], ref[m], rtol=1e-5)

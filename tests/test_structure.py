@@ -78,7 +78,7 @@ def test_presets_and_option_errors_name_the_option():
 def _imports(path: Path) -> set[str]:
     """Absolute names of the modules a file imports (relative imports resolved)."""
     rel = path.relative_to(ROOT).with_suffix("")
-    package = list(rel.parts[:-1]) if rel.name != "__init__" else list(rel.parts[:-1])
+    package = list(rel.parts[:-1])
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):

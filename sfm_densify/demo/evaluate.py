@@ -515,7 +515,7 @@ def format_table(rows: dict[str, dict]) -> str:
         a, b = r["1%"], r["2%"]
 
         def f(x):
-            return f"{x:6.3f}" if x == x else "   nan"
+            return "   nan" if np.isnan(x) else f"{x:6.3f}"
 
         lines.append(f"{name:<22} {r['rel']:7.4f} {f(r['delta1'])} {f(r['coverage'])} | "
                      f"{f(a['precision'])} {f(a['recall'])} {f(a['fscore'])} | "
