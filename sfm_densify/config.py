@@ -257,9 +257,14 @@ class FusionConfig(_Section):
              "under at least this angle (far, poorly constrained surfaces); 0 turns the check off.",
         unit="degrees", minimum=0.0, maximum=30.0)
     single_view_twice: bool = option(
-        False, "Integrate twice the pixels no neighbour can check whose photometric score is at least 0.5, "
-               "so a surface only one view sees survives --weight-threshold 1.",
+        False, "Integrate twice the pixels that no checking neighbour agrees with and none sees through "
+               "(each is occluded there or does not see it) whose photometric score is at least "
+               "--single-view-score, so that a surface only one depth map holds survives "
+               "--weight-threshold 1. Needs the multi-view stage's scores.",
         flag="--single-view-twice/--no-single-view-twice")
+    single_view_score: float = option(
+        0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
+             "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
 
     def __post_init__(self) -> None:
@@ -394,9 +399,10 @@ def option_fields() -> list[tuple[str, dataclasses.Field]]:
 
 #: Named presets. ``fast``: the embedded planar prior, Poisson alignment, no refiner, no
 #: multi-view stage. ``default`` (what a plain run uses): the same with the multi-view
-#: photometric stage.
+#: photometric stage, the triangulation-angle filter and the single-view rule in fusion.
 PRESETS: dict[str, DensifyConfig] = {
     "fast": DensifyConfig(preset="fast"),
-    "default": DensifyConfig(depth=DepthConfig(multiview=True), fusion=FusionConfig(min_triangulation_deg=2.0),
+    "default": DensifyConfig(depth=DepthConfig(multiview=True),
+                             fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True),
                              preset="default"),
 }

@@ -204,8 +204,17 @@ class TSDFFusion:
         extr = o3c.Tensor(ext, o3c.float64)
         d_img = o3d.t.geometry.Image(o3c.Tensor(depth).to(self.device))
         p = self.params
-        blocks = self.grid.compute_unique_block_coordinates(
-            d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        try:
+            blocks = self.grid.compute_unique_block_coordinates(
+                d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        except RuntimeError as exc:
+            # Open3D samples the depth sparsely when it looks for blocks: a map with only a
+            # few scattered pixels can touch none, and Open3D aborts the frame
+            if "No block is touched" not in str(exc):
+                raise
+            logger.info("a depth map with %d pixels touched no TSDF block: nothing to integrate",
+                        int(np.count_nonzero(depth)))
+            return
         if color is None:
             self.grid.integrate(blocks, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
         else:
@@ -251,8 +260,8 @@ def _check_against(depth, K, T, dj, Kj, Tj, rel_tol, free_tol, support, violatio
     H, W = depth.shape
     Hj, Wj = dj.shape
     # neighbour-from-view transform: x_j = A x_cam + b
-    A = Tj[:, :3] @ T[:, :3].T
-    b = Tj[:, 3] - A @ T[:, 3]
+    A = np.ascontiguousarray(Tj[:, :3]) @ np.ascontiguousarray(T[:, :3].T)
+    b = Tj[:, 3] - A @ np.ascontiguousarray(T[:, 3])
     for i in nb.prange(H):
         for j in range(W):
             d = depth[i, j]
@@ -348,9 +357,9 @@ def _best_angle(depth, K, T, centers, out):
     """Per pixel: the largest angle (degrees) at its 3D point between the rays to this
     view's centre and to any of ``centers`` (N, 3) (world frame)."""
     H, W = depth.shape
-    R = T[:, :3]
-    t = T[:, 3]
-    C = -(R.T @ t)
+    R = np.ascontiguousarray(T[:, :3])
+    t = np.ascontiguousarray(T[:, 3])
+    C = -(np.ascontiguousarray(R.T) @ t)
     for i in nb.prange(H):
         for j in range(W):
             d = depth[i, j]
@@ -404,9 +413,10 @@ class FilterRule:
         as seen through (relative depth).
     min_triangulation_deg : drop a pixel when no covisible view sees its point under at
         least this angle (0: off).
-    single_view_twice : pixels that no neighbour can check (outside their images) and
-        whose photometric score is at least ``single_view_score`` are integrated twice, so
-        that a surface only this view sees survives a weight threshold of 1.
+    single_view_twice : pixels that no checking neighbour agrees with and none sees
+        through (occluded there, or outside its image), with a photometric score of at least
+        ``single_view_score``, are integrated twice, so that a surface that only this view's
+        depth map holds survives a weight threshold of 1.
     """
 
     min_support: int = 0
@@ -469,7 +479,9 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
              "mean_support": float(sup[has].mean()) if has.any() else 0.0, "unchecked": float(((chk == 0) & has).sum() / n)}
     twice = None
     if rule.single_view_twice and score is not None:
-        mask = keep & (chk == 0) & (photometric >= rule.single_view_score)
+        # no neighbour's depth agrees and none sees through the point (each is occluded
+        # there or does not see it), yet the images match: a surface one depth map holds
+        mask = keep & (sup == 0) & (vio == 0) & (photometric >= rule.single_view_score)
         stats["single_view_twice"] = float(mask.sum() / n)
         if mask.any():
             twice = np.where(mask, depth, 0).astype(np.float32)

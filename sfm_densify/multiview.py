@@ -81,6 +81,10 @@ class MultiViewParams:
         (empty: off).
     full_edge_window : window of the full-resolution choice between the 4 nearest
         half-resolution estimates.
+    ratio_median : side (3 or 5; 0: off) of a median filter over the ratio of the searched
+        to the input depth, at the working resolution: winner-take-all leaves isolated
+        wrong choices on grazing, finely textured surfaces (floors), which it removes
+        while depth edges, wider than its half side, stay.
     """
 
     window: int = 7
@@ -95,9 +99,10 @@ class MultiViewParams:
     round_shifts: tuple = ((1, 3, 8), (1, 2))
     round_windows: tuple = (7, 5)
     subsample_steps: tuple = (-0.01, -0.005, 0.0, 0.005, 0.01)
-    full_steps: tuple = (-0.008, -0.004, 0.0, 0.004, 0.008)
+    full_steps: tuple = (-0.005, 0.0, 0.005)
     full_window: int = 9
     full_edge_window: int = 5
+    ratio_median: int = 5
 
 
 @dataclass
@@ -356,7 +361,7 @@ def _warp_products(depth, fx, fy, cx, cy, M, e, src, ref, out):
 def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, out_cost, out_ncc, textured):
     """Per-pixel photometric cost from the box means of each source.
 
-    sums : (n_src, 4, h, w) window means of S, S*S, S*ref and the validity mask.
+    sums : (n_src, h, w, 4) window means of S, S*S, S*ref and the validity mask.
     out_cost : the mean of the ``best_k`` lowest (1 - NCC); 1.5 when fewer than that many
     sources see enough of the window (or the window leaves the image): no reliable
     evidence; 1.0 where the reference window is texture-less (no information).
@@ -379,13 +384,13 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, out_cost, out
                 out_ncc[i, j] = 0.0
                 continue
             for s in range(n_src):
-                vm = sums[s, 3, i, j]
+                vm = sums[s, i, j, 3]
                 c[s] = 1.5
                 if vm < min_valid:
                     continue
-                ms = sums[s, 0, i, j] / vm
-                vs = sums[s, 1, i, j] / vm - ms * ms
-                cov = sums[s, 2, i, j] / vm - ms * mean_r[i, j]
+                ms = sums[s, i, j, 0] / vm
+                vs = sums[s, i, j, 1] / vm - ms * ms
+                cov = sums[s, i, j, 2] / vm - ms * mean_r[i, j]
                 if vs <= 1e-6:
                     continue
                 ncc = cov / math.sqrt(vs * var_r[i, j])
@@ -433,7 +438,8 @@ class _Level:
             self.src.append((_resize(s.grey, (hs, ws)), (Ks @ R).astype(np.float64), (Ks @ t).astype(np.float64)))
         n = len(self.src)
         self.products = np.zeros((4, self.h, self.w), np.float32)
-        self.sums = np.zeros((n, 4, self.h, self.w), np.float32)
+        self._interleaved = np.zeros((self.h, self.w, 4), np.float32)
+        self.sums = np.zeros((n, self.h, self.w, 4), np.float32)
 
     def set_window(self, window: int) -> None:
         """Use a ``window`` x ``window`` NCC window (reference statistics cached per size)."""
@@ -454,9 +460,11 @@ class _Level:
 
         for s, (img, M, e) in enumerate(self.src):
             _warp_products(hyp, self.fx, self.fy, self.cx, self.cy, M, e, img, self.ref, self.products)
-            for k in range(4):  # window means, OpenCV's running box filter
-                cv2.boxFilter(self.products[k], cv2.CV_32F, self.ksize, dst=self.sums[s, k], normalize=True,
-                              borderType=cv2.BORDER_REFLECT)
+            # window means of the four products in one box-filter call over interleaved
+            # channels (planes are faster to write from numba, channels to filter)
+            cv2.merge(list(self.products), dst=self._interleaved)
+            cv2.boxFilter(self._interleaved, cv2.CV_32F, self.ksize, dst=self.sums[s], normalize=True,
+                          borderType=cv2.BORDER_REFLECT)
         _cost(self.mean_r, self.var_r, self.sums, params.best_k, params.min_valid, params.min_texture ** 2,
               self.ksize[0] // 2, cost, ncc, textured)
 
@@ -493,6 +501,15 @@ def _shifted(d: np.ndarray, dy: int, dx: int) -> np.ndarray:
     if ys < ye and xs < xe:
         out[ys:ye, xs:xe] = d[ys + dy:ye + dy, xs + dx:xe + dx]
     return out
+
+
+def _median_ratio(ratio: np.ndarray, ksize: int) -> np.ndarray:
+    """Median of a (h, w) float32 ratio map over ``ksize`` x ``ksize`` windows; 0 (no
+    depth) stays 0 and counts as 1 (no change) for its neighbours."""
+    import cv2
+
+    filled = np.where(ratio > 0, ratio, 1.0).astype(np.float32)
+    return np.where(ratio > 0, cv2.medianBlur(filled, ksize), 0.0).astype(np.float32)
 
 
 def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiViewParams,
@@ -584,6 +601,8 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     t1 = time.perf_counter()
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where((prior_h > 0) & (d_h > 0), d_h / prior_h, 0.0).astype(np.float32)
+    if params.ratio_median:
+        ratio = _median_ratio(ratio, params.ratio_median)
     out = np.empty((H, W), np.float32)
     _upsample_ratio(ratio, half.ref, grey, depth, out)
     import cv2

@@ -703,7 +703,8 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                      for n in names}
     rule = FilterRule(min_support=fcfg.min_support, consistency_tol=fcfg.consistency_tol,
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
-                      min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice)
+                      min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
+                      single_view_score=fcfg.single_view_score)
     outcome = fuse_views([FusionView(n, views[n].K, views[n].cam_from_world) for n in names], params,
                          load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
                          load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,

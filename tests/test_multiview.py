@@ -127,3 +127,40 @@ def test_a_view_without_usable_neighbours_keeps_its_prior_with_the_reason(tmp_pa
     np.testing.assert_array_equal(np.load(res.depth_path("lonely.png")), np.load(fast.depth_path("lonely.png")))
     # the other views did get sources
     assert all(len(r.multiview["sources"]) >= 2 for n, r in res.views.items() if n != "lonely.png")
+
+
+def test_a_surface_only_one_depth_map_holds_is_kept_twice_when_the_images_agree():
+    from sfm_densify.fusion import FusionParams, FusionView, fuse_views
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    a = views[1]
+    others = [v for k, v in enumerate(views) if k != 1]
+    occluded = [(v.depth * np.float32(0.7), v.K, v.cam_from_world) for v in others]  # something in front
+    seen_through = [(v.depth * np.float32(1.3), v.K, v.cam_from_world) for v in others]  # they see behind it
+    agreeing = [(v.depth, v.K, v.cam_from_world) for v in others]
+    rule = FilterRule(single_view_twice=True, single_view_score=0.5)
+    high = np.full(a.depth.shape, 0.8, np.float32)
+    low = np.full(a.depth.shape, 0.3, np.float32)
+    inner = np.zeros(a.depth.shape, bool)
+    inner[40:-40, 60:-60] = True  # seen by both neighbours
+
+    kept = check_view(a.depth, a.K, a.cam_from_world, occluded, rule, score=high)
+    assert kept.twice is not None
+    np.testing.assert_array_equal(kept.twice[inner], a.depth[inner])
+    assert check_view(a.depth, a.K, a.cam_from_world, occluded, rule, score=low).twice is None
+    for nb in (seen_through, agreeing):  # contradicted, or already fused by the others
+        t = check_view(a.depth, a.K, a.cam_from_world, nb, rule, score=high).twice
+        assert t is None or not t[inner].any()
+
+    # end to end through the TSDF: alone, the view's surface is below the weight threshold
+    # of 1 unless the rule integrates it twice; then it lands on the plane
+    params = FusionParams(voxel_size=0.05, depth_max=20.0, weight_threshold=1.0)
+    for twice, expect_points in ((False, False), (True, True)):
+        out = fuse_views([FusionView("a", a.K, a.cam_from_world)], params, load_depth=lambda n: a.depth,
+                         load_color=lambda n: None, neighbours={"a": []},
+                         rule=FilterRule(single_view_twice=twice), load_score=lambda n: high, device="cpu",
+                         progress=False)
+        pts = np.asarray(out.point_cloud.points)
+        assert (len(pts) > 1000) == expect_points
+        if expect_points:
+            assert np.percentile(np.abs(pts[:, 2] - 5.0), 95) < 0.05
