@@ -37,8 +37,9 @@ REFINER_ENV = "SFM_DENSIFY_REFINER_MODEL"
 
 #: Prior names that need no model file.
 BUILTIN_PRIORS = ("planar",)
-#: Refiner names that need no model file.
-BUILTIN_REFINERS = ("none",)
+#: Refiner names that need no model file of the user's: "none", and the LDCM-small network
+#: shipped in the package.
+BUILTIN_REFINERS = ("none", "ldcm-small")
 
 
 def option(default: Any, help: str, *, unit: Optional[str] = None, choices: Optional[tuple] = None,
@@ -155,7 +156,8 @@ class DepthConfig(_Section):
     prior_sha256: Optional[str] = option(
         None, "Expected sha256 of the prior model file, checked before it is opened.", metavar="HEX")
     refiner: Union[str, Path, Any, None] = option(
-        None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), or an LDCM "
+        None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), 'ldcm-small' (the "
+              "project's own LDCM-small network, shipped in the package, no download), or an LDCM "
               "point-map ONNX file path or model name in the cache folder. Not given: "
               f"${REFINER_ENV} if set, else 'none'.",
         metavar="NAME|PATH", hidden_aliases=("--refiner-model",))
@@ -372,6 +374,10 @@ def _resolve_model(spec: Any, env_var: str, builtin: str, builtins: tuple) -> An
 
 def model_identity(spec: Any) -> Any:
     """How a resolved model choice is recorded: a built-in name, ``{"path", "sha256"}``, or an object's name."""
+    if isinstance(spec, str) and spec in BUILTIN_REFINERS and spec != "none":
+        from .models.builtin import BUILTIN_REFINER_FILES
+
+        return {"builtin": spec, "sha256": BUILTIN_REFINER_FILES[spec][1]}
     if isinstance(spec, str) and (spec in BUILTIN_PRIORS or spec in BUILTIN_REFINERS):
         return spec
     if isinstance(spec, (str, os.PathLike)):

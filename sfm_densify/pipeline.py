@@ -237,6 +237,13 @@ def make_refiner(config: DensifyConfig) -> Refiner:
         return spec
     from .models import load_refiner
 
+    if spec == "ldcm-small":
+        from .models.builtin import builtin_refiner_file
+
+        path, sha256 = builtin_refiner_file(spec)
+        refiner = load_refiner(path, sha256=sha256, providers=_providers(config.device))
+        refiner.name = "ldcm-small"
+        return refiner
     return load_refiner(spec, sha256=config.depth.refiner_sha256, providers=_providers(config.device))
 
 

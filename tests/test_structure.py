@@ -95,7 +95,8 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_no_core_module_imports_the_demo():
-    core = [p for p in CORE.rglob("*.py") if "demo" not in p.relative_to(CORE).parts]
+    # demo (the example and its evaluation) and train (LDCM-small's training) sit outside the core
+    core = [p for p in CORE.rglob("*.py") if not {"demo", "train"} & set(p.relative_to(CORE).parts)]
     assert len(core) > 15
     for p in core:
         bad = {m for m in _imports(p) if m.startswith("sfm_densify.demo") or m.startswith("sfm_densify_cli")}
@@ -132,6 +133,11 @@ def test_wheel_installs_no_cli_package(tmp_path):
     tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
     assert "sfm_densify" in tops and "sfm_densify_cli" in tops
     assert "cli" not in tops
+    # the built-in LDCM-small refiner is package data, with its recorded sha256
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "sfm_densify/models/weights/ldcm_small.onnx" in names
+    assert "sfm_densify/train/network.py" in names
+    print(f"wheel {wheel.name}: {wheel.stat().st_size / 2**20:.1f} MiB")
     entry = [n for n in zipfile.ZipFile(wheel).namelist() if n.endswith("entry_points.txt")]
     assert "sfm_densify_cli.main:main" in zipfile.ZipFile(wheel).read(entry[0]).decode()
     r = subprocess.run([sys.executable, "-c", "import cli"], capture_output=True, text=True, cwd=tmp_path,

@@ -349,8 +349,9 @@ def build_example(out_dir, *, scene: str = "standard", seed: int = 0, overwrite:
     image_dir.mkdir(parents=True)
     gt_dir.mkdir(parents=True)
 
-    import cv2
     import open3d as o3d
+
+    from ..imageio import encode_png
 
     if p.kind == "room":
         # the example room renders from its Open3D mesh, as it always has
@@ -371,8 +372,8 @@ def build_example(out_dir, *, scene: str = "standard", seed: int = 0, overwrite:
     for k, P in enumerate(poses):
         name = f"view_{k:03d}.png"
         rgb, depth = renderer.render(K, P, p.width, p.height, supersample=p.supersample, lighting=lights[k])
-        if not cv2.imwrite(str(image_dir / name), rgb[..., ::-1]):
-            raise OSError(f"could not write {image_dir / name}")
+        # our own PNG encoder: cv2.imwrite of a PNG can abort once pycolmap is imported
+        (image_dir / name).write_bytes(encode_png(rgb))
         np.save(gt_dir / f"{name}.npy", depth)
         meta["images"][name] = dict(K=K.tolist(), cam_from_world=P.tolist(),
                                     width=p.width, height=p.height)

@@ -100,6 +100,21 @@ def fit_and_pad(h: int, w: int, height: int, width: int) -> Placement:
     return Placement(height, width, ih, iw, (height - ih) // 2, (width - iw) // 2, float(scale))
 
 
+def pad_to_multiple(h: int, w: int, multiple: int, max_pixels: int | None = None) -> Placement:
+    """Keep (h, w) at scale 1 and pad it, centred, up to the next multiples of ``multiple``.
+
+    Only when ``max_pixels`` is given and h * w exceeds it is the image first scaled down
+    (aspect kept) to fit.
+    """
+    scale = 1.0
+    if max_pixels and h * w > max_pixels:
+        scale = math.sqrt(max_pixels / (h * w))
+    ih, iw = max(1, int(round(h * scale))), max(1, int(round(w * scale)))
+    height = -(-ih // multiple) * multiple
+    width = -(-iw // multiple) * multiple
+    return Placement(height, width, ih, iw, (height - ih) // 2, (width - iw) // 2, float(scale))
+
+
 # --------------------------------------------------------------- resizing
 
 

@@ -8,7 +8,9 @@ lower median of the valid sparse depths (1 if none). Output ``points``
 
 Any view size: a model with a static (h, w) gets the view scaled to fit
 (aspect kept), centred and zero-padded; a dynamic model gets the view resized
-to the nearest multiples of 14 (the authors' rule). Sparse depths are moved to
+to the nearest multiples of its ``patch_size`` (the authors' rule, 14), or, when it
+declares ``resize = pad`` (LDCM-small), kept at its size and zero-padded, centred, to
+the next multiples. Sparse depths are moved to
 their pixel at the new size (none dropped), the coarse depth is resized with
 normalised interpolation (holes kept), the point map is cropped and resized
 back bilinearly.
@@ -38,9 +40,10 @@ class LDCMRefiner:
     Parameters
     ----------
     model : OnnxModel
-    points_from : {"network", "intrinsics"}
-        ``RefinerOutput.points``: the network's point map (default), or the
-        refined depth back-projected with K (COLMAP pixel centres).
+    points_from : {"network", "intrinsics"}, optional
+        ``RefinerOutput.points``: the network's point map, or the refined depth
+        back-projected with K (COLMAP pixel centres). Default: the model's
+        ``points_from`` metadata, else "network".
     keep_holes : bool
         Where the coarse depth has no value (0: the prior's invalid regions),
         the refined depth is 0 too (default True), so those pixels stay out of
@@ -49,7 +52,7 @@ class LDCMRefiner:
         For dynamic-size models, cap h * w of the network input.
     """
 
-    def __init__(self, model: OnnxModel, *, points_from: str = "network", keep_holes: bool = True,
+    def __init__(self, model: OnnxModel, *, points_from: Optional[str] = None, keep_holes: bool = True,
                  max_pixels: Optional[int] = None):
         self.model = model
         if model.meta("role") == "prior":
@@ -73,6 +76,8 @@ class LDCMRefiner:
             raise model.fail(f"no output named {REFINER_OUTPUT!r}")
         if out.rank != 4 or out.shape[3] not in (None, 3):
             raise model.fail(f"output 'points' shape {list(out.shape)}, expected (N, H, W, 3)")
+        if points_from is None:
+            points_from = (model.meta("points_from") or "network").strip().lower()
         if points_from not in ("network", "intrinsics"):
             raise ValueError(f"points_from must be 'network' or 'intrinsics', got {points_from!r}")
         self.static = img.shape[2] is not None and img.shape[3] is not None
@@ -81,6 +86,9 @@ class LDCMRefiner:
         self.keep_holes = keep_holes
         self.max_pixels = max_pixels or (int(model.meta("max_pixels")) if model.meta("max_pixels") else None)
         self.multiple = int(model.meta("patch_size", "14"))
+        self.resize = (model.meta("resize") or "multiple").strip().lower()
+        if self.resize not in ("multiple", "pad"):
+            raise model.fail(f"declared resize {self.resize!r}; expected 'multiple' or 'pad'")
         self.name = f"onnx:{model.meta(META_FAMILY, 'ldcm')}:{model.path.name}"
 
     # ---------------------------------------------------------------- stages
@@ -89,6 +97,8 @@ class LDCMRefiner:
         """Where the (h, w) view sits in the network input."""
         if self.static:
             return P.fit_and_pad(h, w, int(self.size[0]), int(self.size[1]))
+        if self.resize == "pad":
+            return P.pad_to_multiple(h, w, self.multiple, self.max_pixels)
         th, tw = P.multiple_size(h, w, self.multiple, self.max_pixels)
         return P.Placement(th, tw, th, tw, 0, 0, min(th / h, tw / w))
 
