@@ -187,6 +187,14 @@ class DepthConfig(_Section):
     max_views: Optional[int] = option(
         None, "Densify only the first N views (by image name), for quick trials.", unit="views",
         minimum=1, signature=False, metavar="N")
+    model_index: Optional[int] = option(
+        None, "Which model of a sparse folder holding numbered models (0/, 1/, ...). Not given: the folder "
+              "itself is a model, or it holds exactly one; several are refused with a listing.",
+        minimum=0, signature=False, metavar="N")
+    image_list: Optional[str] = option(
+        None, "Text file with one image name per line (as in the COLMAP model; '#' starts a comment): "
+              "densify only those. The other registered images still serve as multi-view sources.",
+        signature=False, metavar="FILE")
     multiview: bool = option(
         False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
                "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")

@@ -230,3 +230,26 @@ def check_model_files(model_dir: Path | str) -> str:
         else:
             _check_text(path, name)
     return ext
+
+
+def model_counts(model_dir: Path | str) -> tuple[int, int]:
+    """(registered images, 3D points) as a model's headers declare them, without reading it.
+
+    Binary files: the leading record counts; text files: the data lines (images take two).
+    """
+    model_dir = Path(model_dir)
+    if all((model_dir / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D")):
+        out = []
+        for name in ("images", "points3D"):
+            with open(model_dir / f"{name}.bin", "rb") as f:
+                head = f.read(8)
+            out.append(int(struct.unpack("<Q", head)[0]) if len(head) == 8 else 0)
+        return out[0], out[1]
+    out = []
+    for name, per in (("images", 2), ("points3D", 1)):
+        lines = [ln for ln in (model_dir / f"{name}.txt").read_text(errors="replace").splitlines()
+                 if not ln.startswith("#")]
+        if name == "points3D":
+            lines = [ln for ln in lines if ln.strip()]
+        out.append(len(lines) // per)
+    return out[0], out[1]

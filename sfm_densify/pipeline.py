@@ -29,7 +29,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import Iterable, Optional, Union
 
 import numpy as np
 import pycolmap
@@ -37,7 +37,7 @@ import pycolmap
 from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
-from .errors import DensifyError, EmptyResultError, SceneError, StageOutputError
+from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, StageOutputError
 from .fusion import (FilterRule, FusionView, confidence_png, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
@@ -278,14 +278,41 @@ def _heldout_score(rec, view: View, depth: np.ndarray, held: set[int], scale: fl
     return HeldoutScore(observations=int(len(z)), predicted=m["n"], rel=m["rel"], delta1=m["delta1"])
 
 
-def _load_reconstruction(sparse: Union[Path, str, pycolmap.Reconstruction]):
+def _load_reconstruction(sparse: Union[Path, str, pycolmap.Reconstruction], model_index: Optional[int] = None):
     """(reconstruction, model folder or None, JSON description of the input)."""
     if isinstance(sparse, pycolmap.Reconstruction):
         if sparse.num_reg_images() == 0:
             raise SceneError("the given reconstruction has no registered image")
         return sparse, None, {"reconstruction_sha256": reconstruction_identity(sparse)}
-    model_dir = find_model_dir(sparse)
+    model_dir = find_model_dir(sparse, model_index)
     return read_reconstruction(model_dir), model_dir, {"sparse_dir": str(model_dir.resolve())}
+
+
+def read_image_list(path: Path | str, names: Iterable[str]) -> list[str]:
+    """The image names listed in ``path`` (one per line, ``#`` comments, blank lines
+    ignored), checked against the model's ``names``; in the file's order, duplicates once.
+
+    Raises ConfigError naming the file when it cannot be read, is empty, or lists names
+    that the model does not hold (the first few are named).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the image list ({exc})") from exc
+    listed = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line and line not in listed:
+            listed.append(line)
+    if not listed:
+        raise ConfigError(f"{path}: the image list names no image")
+    known = set(names)
+    unknown = [n for n in listed if n not in known]
+    if unknown:
+        raise ConfigError(f"{path}: {len(unknown)} listed image(s) are not registered in the model: "
+                          + ", ".join(repr(n) for n in unknown[:5]) + (" ..." if len(unknown) > 5 else ""))
+    return listed
 
 
 def _config(config: Optional[DensifyConfig], preset: str, options: dict) -> DensifyConfig:
@@ -386,7 +413,7 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
     image_dir, ws = Path(image_dir), Workspace(out_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder not found")
-    rec, model_dir, rec_input = _load_reconstruction(reconstruction)
+    rec, model_dir, rec_input = _load_reconstruction(reconstruction, cfg.depth.model_index)
     check_image_names(im.name for im in rec.images.values())
     inputs = [image_dir] + ([model_dir] if model_dir is not None else [])
     with ws.open(inputs):
@@ -401,6 +428,9 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     scale = dcfg.scale_factor
     t_start = time.perf_counter()
     stats = scene_depth_statistics(rec)
+    listed = None  # checked before anything is written
+    if dcfg.image_list is not None:
+        listed = set(read_image_list(dcfg.image_list, (im.name for im in rec.images.values() if im.has_pose)))
     previous = ws.prepare(cfg.depth_signature(), {**rec_input, "image_dir": str(image_dir.resolve())}, overwrite)
     prior, refiner = make_prior(cfg), make_refiner(cfg)
     held = heldout_point_ids(rec.points3D.keys(), dcfg.holdout_fraction, dcfg.holdout_seed)
@@ -410,7 +440,10 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     ws.write_json("depth/" + export.PNG_SCALE_FILE, export.png_scale_record(depth_unit, dcfg.units))
 
     all_entries = list(iter_views(rec, max_image_size=dcfg.max_image_size))
-    entries = all_entries if dcfg.max_views is None else all_entries[: dcfg.max_views]
+    entries = all_entries
+    if listed is not None:
+        entries = [e for e in all_entries if e[1] in listed]
+    entries = entries if dcfg.max_views is None else entries[: dcfg.max_views]
     mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg) if dcfg.multiview else None
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
@@ -777,7 +810,7 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     ws = Workspace(out_dir)
     inputs = [Path(image_dir)]
     if not isinstance(sparse_dir, pycolmap.Reconstruction):
-        inputs.append(find_model_dir(sparse_dir))
+        inputs.append(find_model_dir(sparse_dir, cfg.depth.model_index))
     with ws.open(inputs):
         depth = depth_stage(cfg, sparse_dir, image_dir, ws.root, overwrite=overwrite, progress=progress)
         fused = fuse_stage(cfg, ws.root, image_dir=image_dir, progress=progress)

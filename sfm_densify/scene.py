@@ -110,12 +110,23 @@ def view_from_record(name: str, record: dict) -> View:
                 K=K, cam_from_world=np.asarray(record["cam_from_world"], dtype=np.float64))
 
 
-def find_model_dir(sparse_dir: Path | str) -> Path:
+def find_model_dir(sparse_dir: Path | str, model_index: Optional[int] = None) -> Path:
     """Return the folder that holds the COLMAP model files.
 
-    Accepts the model folder itself or a parent holding exactly one model in ``0/``
-    (COLMAP's ``sparse/`` layout). Raises :class:`SceneError` naming the folder.
+    Parameters
+    ----------
+    sparse_dir : the model folder itself, or COLMAP's ``sparse/`` holding numbered models
+        ``0/``, ``1/``, ...
+    model_index : which numbered model to take. Not given: ``sparse_dir`` itself when it
+        is a model, else its only numbered model.
+
+    Raises
+    ------
+    SceneError : naming the folder: not a model; several models and no ``model_index``
+        (the message lists each with its image and point counts); no model of that number.
     """
+    from .model_files import model_counts
+
     sparse_dir = Path(sparse_dir)
     if not sparse_dir.is_dir():
         raise SceneError(f"{sparse_dir}: not a folder (expected a COLMAP model folder)")
@@ -126,21 +137,46 @@ def find_model_dir(sparse_dir: Path | str) -> Path:
         )
 
     if has_model(sparse_dir):
+        if model_index is not None:
+            raise SceneError(f"{sparse_dir}: is itself a COLMAP model; --model-index applies to a folder "
+                             "holding numbered models (0/, 1/, ...)")
         return sparse_dir
-    if has_model(sparse_dir / "0"):
-        logger.info("using the model in %s", sparse_dir / "0")
-        return sparse_dir / "0"
+    numbered = sorted((d for d in sparse_dir.iterdir() if d.name.isdigit() and d.is_dir() and has_model(d)),
+                      key=lambda d: int(d.name))
+
+    def listing() -> str:
+        parts = []
+        for d in numbered:
+            try:
+                n_img, n_pts = model_counts(d)
+                parts.append(f"{d.name}/ ({n_img} images, {n_pts} points)")
+            except OSError:
+                parts.append(f"{d.name}/ (unreadable)")
+        return ", ".join(parts)
+
+    if model_index is not None:
+        for d in numbered:
+            if int(d.name) == model_index:
+                return d
+        raise SceneError(f"{sparse_dir}: no model {model_index}/" + (f"; it holds {listing()}" if numbered else ""))
+    if len(numbered) == 1:
+        logger.info("using the model in %s", numbered[0])
+        return numbered[0]
+    if len(numbered) > 1:
+        raise SceneError(f"{sparse_dir}: holds {len(numbered)} models: {listing()}; choose one with "
+                         "--model-index N (model_index=N)")
     raise SceneError(
         f"{sparse_dir}: not a COLMAP model (expected cameras, images and points3D as .bin or .txt)"
     )
 
 
-def read_reconstruction(sparse_dir: Path | str) -> pycolmap.Reconstruction:
+def read_reconstruction(sparse_dir: Path | str, model_index: Optional[int] = None) -> pycolmap.Reconstruction:
     """Read a COLMAP model (binary or text) and drop 3D points with non-finite coordinates.
 
     Parameters
     ----------
-    sparse_dir : the model folder (or its parent ``sparse/`` holding ``0/``).
+    sparse_dir : the model folder (or its parent ``sparse/`` holding ``0/``, ...).
+    model_index : see :func:`find_model_dir`.
 
     Returns
     -------
@@ -154,7 +190,7 @@ def read_reconstruction(sparse_dir: Path | str) -> pycolmap.Reconstruction:
     """
     from .model_files import check_model_files
 
-    model_dir = find_model_dir(sparse_dir)
+    model_dir = find_model_dir(sparse_dir, model_index)
     check_model_files(model_dir)
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
