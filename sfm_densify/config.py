@@ -195,6 +195,11 @@ class DepthConfig(_Section):
         None, "Text file with one image name per line (as in the COLMAP model; '#' starts a comment): "
               "densify only those. The other registered images still serve as multi-view sources.",
         signature=False, metavar="FILE")
+    mask_dir: Optional[str] = option(
+        None, "Folder of masks named as COLMAP names them, <image name>.png (sub/a.jpg -> sub/a.jpg.png), at "
+              "the original image's size; zero pixels are ignored: they get no depth (so they are never "
+              "fused) and the SfM points seen there are not used. An image without a mask file is used "
+              "whole.", metavar="DIR")
     multiview: bool = option(
         False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
                "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")

@@ -45,7 +45,8 @@ from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
 from .refine import PassThroughRefiner, Refiner
 from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, depth_totals, record_line
-from .scene import (View, covisibility, find_model_dir, iter_views, load_view_image, read_reconstruction,
+from .scene import (View, covisibility, find_model_dir, iter_views, load_view_image, load_view_mask, mask_path,
+                    read_reconstruction,
                     scene_depth_statistics, view_from_record)
 from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_from_observations
 from .workspace import (CAMERAS_FILE, REPORT_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace,
@@ -278,6 +279,17 @@ def _heldout_score(rec, view: View, depth: np.ndarray, held: set[int], scale: fl
     return HeldoutScore(observations=int(len(z)), predicted=m["n"], rel=m["rel"], delta1=m["delta1"])
 
 
+def _observations_in_mask(obs: tuple, mask: np.ndarray) -> tuple:
+    """The observations (as :func:`~sfm_densify.sparse.observations` returns them) whose
+    pixel is kept by the (H, W) bool mask."""
+    uv = obs[0]
+    h, w = mask.shape
+    col = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 1)
+    row = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 1)
+    keep = mask[row, col]
+    return tuple(a[keep] for a in obs)
+
+
 def _load_reconstruction(sparse: Union[Path, str, pycolmap.Reconstruction], model_index: Optional[int] = None):
     """(reconstruction, model folder or None, JSON description of the input)."""
     if isinstance(sparse, pycolmap.Reconstruction):
@@ -329,7 +341,18 @@ def _digest(*parts) -> str:
     return h.hexdigest()[:32]
 
 
-def view_fingerprint(view: View, obs: tuple, image_path: Path, depth_unit: float) -> dict:
+def _file_digest(path: Optional[Path]) -> str:
+    if path is None:
+        return "none"
+    try:
+        st = path.stat()
+        return _digest(st.st_size, st.st_mtime_ns)
+    except OSError:
+        return "missing"
+
+
+def view_fingerprint(view: View, obs: tuple, image_path: Path, depth_unit: float,
+                     mask_file: Optional[Path] = None) -> dict:
     """Digests of everything a view's depth is computed from (the depth options aside).
 
     Parameters
@@ -338,16 +361,16 @@ def view_fingerprint(view: View, obs: tuple, image_path: Path, depth_unit: float
     obs : its SfM observations after the holdout (:func:`sfm_densify.sparse.observations`).
     image_path : its image file (size and modification time count, not the content).
     depth_unit : the run's PNG quantum (a change rewrites every PNG).
+    mask_file : its mask file when masks are used (size and modification time; a mask
+        that appears or goes away counts too).
     """
-    try:
-        st = image_path.stat()
-        image = _digest(st.st_size, st.st_mtime_ns)
-    except OSError:
-        image = "missing"
-    return {"camera": _digest(view.source_camera_record(), view.K, view.width, view.height),
-            "pose": _digest(np.asarray(view.cam_from_world, dtype=np.float64)),
-            "observations": _digest(*[np.ascontiguousarray(a) for a in obs]),
-            "image": image, "png": repr(float(depth_unit))}
+    out = {"camera": _digest(view.source_camera_record(), view.K, view.width, view.height),
+           "pose": _digest(np.asarray(view.cam_from_world, dtype=np.float64)),
+           "observations": _digest(*[np.ascontiguousarray(a) for a in obs]),
+           "image": _file_digest(image_path), "png": repr(float(depth_unit))}
+    if mask_file is not None:
+        out["mask"] = _file_digest(mask_file)
+    return out
 
 
 def _depth_file_problem(npy: Path, view: View) -> Optional[str]:
@@ -463,7 +486,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             continue
         t0 = time.perf_counter()
         obs = observations(rec, view, exclude=held)
-        fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit)
+        mask_file = mask_path(dcfg.mask_dir, view.name) if dcfg.mask_dir is not None else None
+        fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
         if mv is not None:
             fingerprint["sources"] = mv.fingerprint(view)
         t_obs = time.perf_counter() - t0
@@ -488,8 +512,18 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id,
                               fingerprint=fingerprint))
             continue
+        mask = None
+        if mask_file is not None:
+            try:
+                mask = load_view_mask(view, dcfg.mask_dir)
+            except SceneError as exc:
+                finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id,
+                                  fingerprint=fingerprint))
+                continue
         t_load = time.perf_counter() - t0
         t0 = time.perf_counter()
+        if mask is not None:
+            obs = _observations_in_mask(obs, mask)
         sparse = sparse_depth_from_observations(obs, view.height, view.width)
         t_sparse = time.perf_counter() - t0 + t_obs
         if sparse.count < dcfg.min_points:
@@ -512,6 +546,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             depth_sfm, score, mv_info = mv.refine(view, image, vd.depth, sparse.depth, cfg)
             ws.write_bytes(ws.photometric_path(name), export.encode_png(np.round(score * 255).astype(np.uint8)))
             timings["multiview"] = time.perf_counter() - t0
+        if mask is not None:
+            depth_sfm = np.where(mask, depth_sfm, 0).astype(np.float32)
         depth = depth_sfm * np.float32(scale)
         t0 = time.perf_counter()
         ws.write_depth(name, depth, depth_unit)

@@ -24,9 +24,9 @@ from typing import Iterator, Optional
 import numpy as np
 import pycolmap
 
-from .errors import SceneError
+from .errors import ImageReadError, SceneError
 from .geometry import camera_center
-from .imageio import read_rgb
+from .imageio import read_png, read_rgb
 
 logger = logging.getLogger(__name__)
 
@@ -315,6 +315,53 @@ def load_view_image(view: View, image_dir: Path | str) -> np.ndarray:
     map_x, map_y = view._maps
     return cv2.remap(rgb, map_x, map_y, interpolation=cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def mask_path(mask_dir: Path | str, image_name: str) -> Path:
+    """COLMAP's mask naming: ``<mask_dir>/<image name>.png`` (``sub/a.jpg`` -> ``sub/a.jpg.png``)."""
+    return Path(mask_dir) / f"{image_name}.png"
+
+
+def load_view_mask(view: View, mask_dir: Path | str) -> Optional[np.ndarray]:
+    """A view's mask on the undistorted grid, or None when it has no mask file.
+
+    Parameters
+    ----------
+    view : the view.
+    mask_dir : folder of masks (:func:`mask_path`); any grey or colour image at the
+        original image's size, zero = ignore (COLMAP's and nerfstudio's convention).
+
+    Returns
+    -------
+    (H, W) bool at the undistorted camera's resolution, True = use the pixel. Pixels of
+    the undistorted grid that come from outside the original image are False.
+
+    Raises
+    ------
+    SceneError : naming the file: unreadable, or not at the original image's size.
+    """
+    import cv2
+
+    path = mask_path(mask_dir, view.name)
+    if not path.is_file():
+        return None
+    try:
+        raw = read_png(path)
+    except ImageReadError as exc:
+        raise SceneError(f"{path}: cannot read the mask ({exc})") from exc
+    keep = (raw > 0) if raw.ndim == 2 else np.any(raw[..., :3] > 0, axis=2)
+    if keep.shape != (view.camera.height, view.camera.width):
+        raise SceneError(f"{path}: mask is {keep.shape[1]}x{keep.shape[0]} but its image's COLMAP camera is "
+                         f"{view.camera.width}x{view.camera.height}")
+    ucam = view.undistorted_camera
+    if not view.needs_undistortion and (ucam.width, ucam.height) == (keep.shape[1], keep.shape[0]):
+        return keep
+    if view._maps is None:
+        view._maps = undistortion_maps(view.camera, ucam)
+    map_x, map_y = view._maps
+    out = cv2.remap(keep.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out > 0
 
 
 def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:

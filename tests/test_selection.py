@@ -96,3 +96,62 @@ def test_cli_model_index_and_image_list(two_models, tmp_path):
                                  "fast", "--model-index", "0", "--image-list", str(lst)])
     assert r.exit_code == 0, r.output
     assert [p.name for p in (tmp_path / "o" / "depth").glob("*.npy")] == [two_models.names[1] + ".npy"]
+
+
+def test_masks_blank_their_half_in_every_depth_map_and_in_the_cloud(tmp_path):
+    import open3d as o3d
+
+    from sfm_densify.imageio import encode_png
+
+    p = plane_project(tmp_path / "scene", model="SIMPLE_RADIAL", n_views=4, n_points=400)
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    masks = tmp_path / "masks"
+    for im in rec.images.values():
+        cam = rec.cameras[im.camera_id]
+        m = np.full((cam.height, cam.width), 255, np.uint8)
+        m[:, : cam.width // 2] = 0  # ignore the left half
+        (masks / (im.name + ".png")).parent.mkdir(parents=True, exist_ok=True)
+        (masks / (im.name + ".png")).write_bytes(encode_png(m))
+    full = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "full", preset="fast", mesh=False,
+                               progress=False)
+    half = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "half", preset="fast", mask_dir=str(masks),
+                               mesh=False, progress=False)
+    for name in p.names:
+        d = np.load(half.depth_path(name))
+        w = d.shape[1]
+        # the undistorted grid moves the mask's edge by a pixel or two near the border
+        assert np.all(d[:, : w // 2 - 3] == 0), name
+        assert (d[:, w // 2 + 3:] > 0).mean() > 0.8
+        # the kept half keeps its depth (the SfM points of the other half are not used, so the
+        # triangulation's border moves a little)
+        d_full = np.load(full.depth_path(name))[:, w // 2 + 3:]
+        assert (d[:, w // 2 + 3:] > 0).mean() > 0.95 * (d_full > 0).mean()
+    pts_half = np.asarray(o3d.io.read_point_cloud(str(half.fused_ply)).points)
+    pts_full = np.asarray(o3d.io.read_point_cloud(str(full.fused_ply)).points)
+    assert 0 < len(pts_half) < 0.8 * len(pts_full)
+    # every fused point lies where some view kept its pixels: in that view's right half
+    out_rec = pycolmap.Reconstruction(str(half.out_dir / "sparse"))
+    seen_right = np.zeros(len(pts_half), bool)
+    for im in out_rec.images.values():
+        cam = out_rec.cameras[im.camera_id]
+        T = im.cam_from_world().matrix()
+        Xc = pts_half @ T[:, :3].T + T[:, 3]
+        K = cam.calibration_matrix()
+        u = K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2]
+        v = K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]
+        seen_right |= (Xc[:, 2] > 0) & (u >= cam.width / 2 - 4) & (u < cam.width + 1) & (v > -1) & (v < cam.height + 1)
+    assert seen_right.all(), int((~seen_right).sum())
+
+
+def test_a_mask_of_the_wrong_size_skips_its_view_with_the_file_named(tmp_path):
+    from sfm_densify.imageio import encode_png
+
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=3, n_points=300)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    (masks / (p.names[1] + ".png")).write_bytes(encode_png(np.full((10, 10), 255, np.uint8)))
+    r = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", preset="fast", mask_dir=str(masks),
+                            mesh=False, progress=False)
+    assert r.report["depth"]["done"] == 2
+    reason = r.report["depth"]["skipped_views"][p.names[1]]
+    assert p.names[1] + ".png" in reason and "10x10" in reason
