@@ -281,9 +281,24 @@ class FusionConfig(_Section):
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
+    export: str = option(
+        "", "Further outputs, comma-separated: 'colmap' (OUT/colmap: a COLMAP dense workspace with "
+            "undistorted images, PINHOLE model, geometric depth and normal maps, fused.ply and fused.ply.vis), "
+            "'3dgs' (OUT/3dgs: inverse-depth PNGs and depth_params.json for 3D Gaussian Splatting, the fused "
+            "points as points3D), 'nerfstudio' (OUT/nerfstudio: transforms.json with millimetre depth PNGs). "
+            "Empty: none.", metavar="LIST")
+    gs_points: int = option(
+        100000, "Most fused points written as the 3dgs export's points3D (voxel-downsampled to fit).",
+        unit="points", minimum=1, hidden_aliases=("--3dgs-points",), metavar="N")
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from .formats import parse_formats
+
+        try:
+            parse_formats(self.export)
+        except ValueError as exc:
+            raise ConfigError(f"option export (--export): {exc}") from exc
         if self.min_support > self.consistency_views:
             raise ConfigError(
                 f"option min_support (--min-support) is {self.min_support} but only "

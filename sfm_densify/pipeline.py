@@ -43,6 +43,7 @@ from .fusion import (FilterRule, FusionView, confidence_png, fuse_views, fusion_
 from .geometry import sample_at
 from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
+from .formats import FormatWriter, parse_formats
 from .refine import PassThroughRefiner, Refiner
 from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, depth_totals, record_line
 from .scene import (View, covisibility, find_model_dir, iter_views, load_view_image, load_view_mask, mask_path,
@@ -807,6 +808,18 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
     ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"])
     fused = ws / "fused.ply"
+    formats = parse_formats(fcfg.export)
+    if formats and summary["fused_points"] > 0:
+        t0 = time.perf_counter()
+        pcd = outcome.point_cloud
+        writer = FormatWriter(ws, views, names, load_depth, load_color, np.asarray(pcd.points),
+                              np.asarray(pcd.colors) if pcd.has_colors() else None, neighbours)
+        done = {}
+        for fmt in formats:
+            done[fmt] = writer.colmap() if fmt == "colmap" else writer.nerfstudio() if fmt == "nerfstudio" \
+                else writer.gaussian_splatting(fcfg.gs_points)
+        summary["exports"] = {**done, "seconds": time.perf_counter() - t0}
+        ws.update_report(fusion=summary)
     if summary["fused_points"] == 0:
         raise EmptyResultError(
             f"nothing was fused: 0 points in {fused} (no surface seen by more than "
