@@ -281,6 +281,15 @@ class FusionConfig(_Section):
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
+    mesh_clean: bool = option(
+        False, "Clean the mesh: remove degenerate and duplicated triangles and connected components with "
+               "fewer than 1% of the triangles.", flag="--mesh-clean/--no-mesh-clean")
+    mesh_decimate: Optional[int] = option(
+        None, "Quadric decimation of the mesh to at most this many triangles (after --mesh-clean). Not "
+              "given: no decimation.", unit="triangles", minimum=4, metavar="TARGET_FACES")
+    mesh_smooth: int = option(
+        0, "Taubin smoothing iterations of the mesh (volume-preserving); 0: none.", unit="iterations",
+        minimum=0, maximum=100)
     export: str = option(
         "", "Further outputs, comma-separated: 'colmap' (OUT/colmap: a COLMAP dense workspace with "
             "undistorted images, PINHOLE model, geometric depth and normal maps, fused.ply and fused.ply.vis), "

@@ -143,6 +143,52 @@ def canonical_mesh(mesh):
     return out
 
 
+def clean_mesh(mesh, *, decimate_faces: Optional[int] = None, clean: bool = False,
+               min_component_share: float = 0.01, smooth_iterations: int = 0):
+    """Post-process a legacy Open3D triangle mesh; returns (mesh, counts).
+
+    Parameters
+    ----------
+    mesh : legacy ``TriangleMesh`` (output units).
+    decimate_faces : quadric decimation to at most this many triangles (None: keep).
+    clean : remove degenerate and duplicated triangles, duplicated and unreferenced
+        vertices, and connected components with fewer than ``min_component_share`` of
+        the triangles.
+    smooth_iterations : Taubin smoothing iterations (0: none; keeps the volume, unlike
+        Laplacian smoothing).
+
+    Returns
+    -------
+    The mesh in :func:`canonical_mesh` order, and a dict of triangle counts before and
+    after each step.
+    """
+    counts = {"triangles_in": len(mesh.triangles)}
+    if clean and len(mesh.triangles):
+        mesh.remove_degenerate_triangles()
+        mesh.remove_duplicated_triangles()
+        mesh.remove_duplicated_vertices()
+        labels, sizes, _ = mesh.cluster_connected_triangles()
+        labels, sizes = np.asarray(labels), np.asarray(sizes)
+        small = sizes < min_component_share * max(len(labels), 1)
+        mesh.remove_triangles_by_mask(small[labels])
+        mesh.remove_unreferenced_vertices()
+        counts["components_removed"] = int(small.sum())
+        counts["triangles_after_clean"] = len(mesh.triangles)
+    if decimate_faces is not None and len(mesh.triangles) > decimate_faces:
+        colors = mesh.has_vertex_colors()
+        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(decimate_faces))
+        if clean:
+            mesh.remove_degenerate_triangles()
+            mesh.remove_unreferenced_vertices()
+        counts["triangles_after_decimation"] = len(mesh.triangles)
+        del colors
+    if smooth_iterations > 0 and len(mesh.triangles):
+        mesh = mesh.filter_smooth_taubin(number_of_iterations=int(smooth_iterations))
+    mesh = canonical_mesh(mesh)
+    counts["triangles_out"] = len(mesh.triangles)
+    return mesh, counts
+
+
 def _device(device: str):
     import open3d.core as o3c
 

@@ -38,7 +38,7 @@ from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, StageOutputError
-from .fusion import (FilterRule, FusionView, confidence_png, fuse_views, fusion_params_from_depths,
+from .fusion import (FilterRule, FusionView, clean_mesh, confidence_png, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
@@ -801,7 +801,12 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     }
     files = {"fused.ply": export.point_cloud_ply(outcome.point_cloud)}
     if fcfg.mesh:
-        files["mesh.ply"] = export.mesh_ply(outcome.mesh)
+        mesh = outcome.mesh
+        if fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth:
+            mesh, summary["mesh_post"] = clean_mesh(mesh, decimate_faces=fcfg.mesh_decimate, clean=fcfg.mesh_clean,
+                                                    smooth_iterations=fcfg.mesh_smooth)
+            summary["mesh_vertices"], summary["mesh_triangles"] = len(mesh.vertices), len(mesh.triangles)
+        files["mesh.ply"] = export.mesh_ply(mesh)
     summary["timings_s"]["encode"] = time.perf_counter() - t0
     report = ws.read_json(REPORT_FILE, {}) or {}
     report["fusion"] = summary

@@ -162,3 +162,17 @@ def test_nerfstudio_transforms_and_depths(exported):
         assert mm.dtype == np.uint16
         np.testing.assert_array_equal(mm, np.round(d * 1000).astype(np.uint16))
         assert fr["fl_x"] == pytest.approx(cams[name]["K"][0][0])
+
+
+def test_mesh_decimation_in_the_pipeline_reports_face_counts(tmp_path):
+    import open3d as o3d
+
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4, n_points=400)
+    r = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", preset="fast", mesh_clean=True,
+                            mesh_decimate=300, progress=False)
+    fus = r.report["fusion"]
+    mesh = o3d.io.read_triangle_mesh(str(r.mesh_ply))
+    assert len(mesh.triangles) == fus["mesh_triangles"] == fus["mesh_post"]["triangles_out"] <= 300
+    assert fus["mesh_post"]["triangles_in"] > 300
+    z = np.asarray(mesh.vertices)[:, 2]
+    assert np.median(np.abs(z - p.plane_z)) < 0.02 * p.plane_z

@@ -102,3 +102,25 @@ def test_consistency_support_counts_agreeing_views():
     assert (s[:, 12:38] == 2).all() and (s[:, 52:] == 2).all()
     # view 1 sits 0.2 to the right: the left 10 pixels fall outside it, only view 0 agrees
     assert (s[:, :9] == 1).all()
+
+
+def test_mesh_clean_and_decimation_keep_the_surface():
+    """A sphere of 20k triangles plus a tiny floating triangle: cleaning removes the
+    fragment, decimation reaches the target, the surface stays on the sphere."""
+    import open3d as o3d
+
+    from sfm_densify.fusion import clean_mesh
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=60)
+    frag = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array([[5.0, 0, 0], [5.1, 0, 0], [5, 0.1, 0]])),
+                                     o3d.utility.Vector3iVector(np.array([[0, 1, 2]], np.int32)))
+    mesh = sphere + frag
+    n_in = len(mesh.triangles)
+    out, counts = clean_mesh(mesh, decimate_faces=2000, clean=True)
+    assert counts["triangles_in"] == n_in and counts["components_removed"] == 1
+    assert 1500 <= len(out.triangles) <= 2000 == 2000 and counts["triangles_out"] == len(out.triangles)
+    r = np.linalg.norm(np.asarray(out.vertices), axis=1)
+    assert np.all(np.abs(r - 1.0) < 0.02)
+    # deterministic: the same input gives the same mesh
+    again, _ = clean_mesh(sphere + frag, decimate_faces=2000, clean=True)
+    np.testing.assert_array_equal(np.asarray(again.triangles), np.asarray(out.triangles))
