@@ -169,19 +169,28 @@ def png_scale_record(depth_unit: float, units: str) -> dict:
                           "SfM observation depths"}
 
 
+#: PLY vertex coordinates are written as float64 when any |coordinate| reaches this
+#: (output units), else as float32
+FLOAT64_FROM = 1.0e4
+
+
 def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
                colors: Optional[np.ndarray] = None, triangles: Optional[np.ndarray] = None) -> bytes:
     """Binary little-endian PLY of points or a triangle mesh.
 
     Parameters
     ----------
-    vertices : (N, 3) float, written as float32.
+    vertices : (N, 3) float, written as float32, or as float64 when any |coordinate| is
+        at least :data:`FLOAT64_FROM` (georeferenced scenes).
     normals : (N, 3) float or None.
     colors : (N, 3) float in [0, 1] or None, written as uint8 RGB.
     triangles : (M, 3) int vertex indices or None (a point cloud).
     """
-    v = np.asarray(vertices, dtype="<f4").reshape(-1, 3)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    v64 = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    # float32 keeps ~7 digits: coordinates far from the origin (georeferenced) go out as double
+    far = len(v64) and np.abs(v64).max() >= FLOAT64_FROM
+    v = v64.astype("<f8") if far else v64.astype("<f4")
+    fields = [("x", v.dtype.str), ("y", v.dtype.str), ("z", v.dtype.str)]
     cols = [v]
     if normals is not None and len(normals) == len(v):
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
@@ -194,7 +203,7 @@ def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
     if colors is not None and len(colors) == len(v):
         c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
         rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    ply_type = {"<f4": "float", "|u1": "uchar"}
+    ply_type = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
     header += [f"property {ply_type[t]} {n}" for n, t in rec.dtype.descr]
     body = rec.tobytes()

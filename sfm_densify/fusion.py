@@ -143,6 +143,37 @@ def canonical_mesh(mesh):
     return out
 
 
+#: camera centres farther than this from the world origin (output units) make fusion
+#: work in a shifted frame (:func:`fusion_origin`)
+FAR_FROM_ORIGIN = 1.0e4
+
+
+def fusion_origin(centers) -> np.ndarray:
+    """(3,) float64 origin for fusion: zero for ordinary scenes; for camera centres beyond
+    :data:`FAR_FROM_ORIGIN`, their mean rounded to whole units (georeferenced models)."""
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    if not len(c) or np.abs(c).max() < FAR_FROM_ORIGIN:
+        return np.zeros(3)
+    return np.round(c.mean(axis=0))
+
+
+def shift_pose(cam_from_world: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The (3, 4) pose in the world frame moved by ``-origin`` (X' = X - origin)."""
+    T = np.array(cam_from_world, dtype=np.float64)
+    T[:, 3] = T[:, 3] + T[:, :3] @ np.asarray(origin, dtype=np.float64)
+    return T
+
+
+def shift_geometry(point_cloud, mesh, origin: np.ndarray) -> None:
+    """Add ``origin`` back to a legacy point cloud's and mesh's vertices (float64, in place)."""
+    import open3d as o3d
+
+    o = np.asarray(origin, dtype=np.float64)
+    point_cloud.points = o3d.utility.Vector3dVector(np.asarray(point_cloud.points) + o)
+    if mesh is not None and len(mesh.vertices):
+        mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices) + o)
+
+
 def clean_mesh(mesh, *, decimate_faces: Optional[int] = None, clean: bool = False,
                min_component_share: float = 0.01, smooth_iterations: int = 0):
     """Post-process a legacy Open3D triangle mesh; returns (mesh, counts).

@@ -38,7 +38,7 @@ from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, StageOutputError
-from .fusion import (FilterRule, FusionView, clean_mesh, confidence_png, fuse_views, fusion_params_from_depths,
+from .fusion import (FilterRule, FusionView, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
@@ -782,10 +782,16 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
                       min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
                       single_view_score=fcfg.single_view_score)
-    outcome = fuse_views([FusionView(n, views[n].K, views[n].cam_from_world) for n in names], params,
+    # far from the origin (georeferenced scenes) Open3D's float32 grid would lose precision:
+    # fuse in a frame shifted by a whole-unit origin, shift the results back in float64
+    origin = fusion_origin([centers[n] for n in names])
+    outcome = fuse_views([FusionView(n, views[n].K, shift_pose(views[n].cam_from_world, origin)) for n in names],
+                         params,
                          load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
                          load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
                          device=cfg.device, progress=progress)
+    if np.any(origin):
+        shift_geometry(outcome.point_cloud, outcome.mesh, origin)
     t0 = time.perf_counter()
     units = stats_file.get("units") if stats_file else None
     summary = {
@@ -793,6 +799,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                    "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
                    "block_resolution": params.block_resolution},
         "params_from": source, "units": units or "units of the depth maps",
+        "origin": origin.tolist(),
         "consistency_views": k, "rule": asdict(rule),
         "mesh": fcfg.mesh, "views": len(names), "fused_points": len(outcome.point_cloud.points),
         "mesh_vertices": len(outcome.mesh.vertices), "mesh_triangles": len(outcome.mesh.triangles),

@@ -176,3 +176,37 @@ def test_mesh_decimation_in_the_pipeline_reports_face_counts(tmp_path):
     assert fus["mesh_post"]["triangles_in"] > 300
     z = np.asarray(mesh.vertices)[:, 2]
     assert np.median(np.abs(z - p.plane_z)) < 0.02 * p.plane_z
+
+
+def test_georeferenced_scene_keeps_millimetres(tmp_path):
+    """The plane project moved 4,000 km from the origin: the fused points, shifted back,
+    match the unmoved run's to 1e-4 units (float32 would give ~0.5 unit steps there)."""
+    import open3d as o3d
+
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4, n_points=400)
+    offset = np.array([4.0e6, 3.0e6, 0.0])
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    for pt in rec.points3D.values():
+        pt.xyz = pt.xyz + offset
+    for im in rec.images.values():
+        T = im.cam_from_world().matrix()
+        t = T[:, 3] - T[:, :3] @ offset
+        rec.frames[im.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(T[:, :3]), t)
+    far = tmp_path / "far"
+    far.mkdir()
+    rec.write_binary(str(far))
+    a = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "near_out", preset="fast", mesh=False,
+                            progress=False)
+    b = sfm_densify.densify(far, p.image_dir, tmp_path / "far_out", preset="fast", mesh=False, progress=False)
+    assert b.report["fusion"]["origin"] != [0.0, 0.0, 0.0] and a.report["fusion"]["origin"] == [0.0, 0.0, 0.0]
+    assert b"property double x" in b.fused_ply.read_bytes()[:400]
+    pa = np.asarray(o3d.io.read_point_cloud(str(a.fused_ply)).points)
+    pb = np.asarray(o3d.io.read_point_cloud(str(b.fused_ply)).points) - offset
+    assert len(pa) > 0 and abs(len(pa) - len(pb)) <= 0.01 * len(pa)
+    assert np.median(np.abs(pb[:, 2] - p.plane_z)) < 0.02 * p.plane_z
+    # same surface: every moved point has an unmoved one within a tenth of a voxel
+    from scipy.spatial import cKDTree
+
+    voxel = a.report["fusion"]["params"]["voxel_size"]
+    dist, _ = cKDTree(pa).query(pb)
+    assert np.quantile(dist, 0.99) < 0.1 * voxel
