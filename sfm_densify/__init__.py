@@ -9,13 +9,27 @@ networks), :mod:`.fusion` (Open3D TSDF), :mod:`.export` (files on disk);
 
 __version__ = "0.2.0"
 
-# cv2 before pycolmap: in the other order their bundled zlibs clash and a PNG write
-# aborts the process (see sfm_densify.imageio; our own PNG writer is safe either way).
+# zlib and cv2 before pycolmap: they load the system libz first, so that pycolmap's own
+# exported zlib symbols never capture libz's internal calls (the abort explained in
+# sfm_densify.imageio; our PNG writer checks the order and stays safe either way).
+import zlib  # noqa: E402, F401
+
 import cv2  # noqa: E402, F401
 import numba  # noqa: E402
 
 # the parallel kernels need no TBB; trying it first only warns about an old system TBB
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+from .imageio import guard_numba_mangling as _guard_numba_mangling  # noqa: E402
+
+if _guard_numba_mangling():
+    import logging as _logging
+
+    _logging.getLogger(__name__).warning(
+        "pycolmap was imported before sfm_densify (and before zlib): its bundled zlib captures the "
+        "system libz in this process, so zlib compression would abort. sfm_densify works around it "
+        "(stored PNG blocks, numba symbol names without zlib); other libraries' zlib use may still "
+        "abort. Import sfm_densify (or zlib) before pycolmap to avoid this.")
 
 from .config import PRESETS, DensifyConfig, DepthConfig, FusionConfig  # noqa: E402
 from .errors import (ConfigError, DensifyError, EmptyResultError, ImageReadError, ModelError,  # noqa: E402

@@ -204,8 +204,8 @@ def test_bad_input_errors_name_the_file(tmp_path):
 def test_png_writing_survives_pycolmap_first(plane, tmp_path):
     """The whole pipeline, PNGs included, in a process that imported pycolmap before cv2.
 
-    In that order cv2.imwrite and zlib.compress abort (seen in a fresh virtual
-    environment); our writer must not.
+    In that order cv2.imwrite, zlib.compress and numba's first compilation abort (the
+    cause is in sfm_densify.imageio); our writer and the JIT must not.
     """
     out = tmp_path / "out"
     code = (
@@ -221,10 +221,33 @@ def test_png_writing_survives_pycolmap_first(plane, tmp_path):
         "    assert png.dtype == np.uint16 and np.abs(png * unit - d).max() <= unit\n"
         "print('ok', len(res.views))\n"
     )
+    # a cold numba cache: numba's JIT compresses symbol-name summaries with zlib, which in
+    # this order aborted too (sfm_densify.imageio.guard_numba_mangling)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba_cache")}
     r = subprocess.run([sys.executable, "-c", code, str(plane.sparse_dir), str(plane.image_dir), str(out)],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["ok", str(len(plane.names))]
+    assert "pycolmap was imported before sfm_densify" in r.stderr
+    # that order is detected: the PNGs are written with stored blocks (2 bytes per depth pixel)
+    name0 = plane.names[0]
+    stored = (out / "depth" / f"{name0}.png").stat().st_size
+    assert stored > 2 * 71 * 96
+    # and with sfm_densify imported first, zlib is safe and the same PNG is compressed
+    code2 = ("import sfm_densify, pycolmap, sys, pathlib, numpy as np\n"
+             "from sfm_densify.imageio import zlib_is_safe, encode_png, decode_png\n"
+             "from sfm_densify.export import encode_depth_png\n"
+             "d = np.load(sys.argv[1]); u = float(sys.argv[2]); b = encode_depth_png(d, u)\n"
+             "import zlib; zlib.compress(b'x' * 100000)\n"
+             "print(zlib_is_safe(), len(b), int(np.abs(decode_png(b) * u - d).max() <= u))\n")
+    import json as _json
+
+    unit = _json.loads((out / "depth" / "png_scale.json").read_text())["depth_unit"]
+    r = subprocess.run([sys.executable, "-c", code2, str(out / "depth" / f"{name0}.npy"), str(unit)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    safe, size, exact = r.stdout.split()
+    assert safe == "True" and exact == "1" and int(size) < stored
     # and a standard reader (cv2 first, the safe order) reads the same values
     check = (
         "import cv2, sys, numpy as np\n"
