@@ -307,14 +307,23 @@ def load_view_image(view: View, image_dir: Path | str) -> np.ndarray:
             f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]} but its COLMAP camera is "
             f"{view.camera.width}x{view.camera.height}"
         )
+    return to_undistorted_grid(view, rgb, cv2.INTER_LINEAR)
+
+
+def to_undistorted_grid(view: View, array: np.ndarray, interpolation: int) -> np.ndarray:
+    """An (h, w[, c]) array on the original image's grid resampled onto the view's
+    undistorted grid (OpenCV ``interpolation``; outside the original image: 0). Returned
+    as is when the view needs no undistortion."""
+    import cv2
+
     ucam = view.undistorted_camera
-    if not view.needs_undistortion and (ucam.width, ucam.height) == (rgb.shape[1], rgb.shape[0]):
-        return rgb
+    if not view.needs_undistortion and (ucam.width, ucam.height) == (array.shape[1], array.shape[0]):
+        return array
     if view._maps is None:
         view._maps = undistortion_maps(view.camera, ucam)
     map_x, map_y = view._maps
-    return cv2.remap(rgb, map_x, map_y, interpolation=cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.remap(array, map_x, map_y, interpolation=interpolation, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0)
 
 
 def mask_path(mask_dir: Path | str, image_name: str) -> Path:
@@ -353,15 +362,7 @@ def load_view_mask(view: View, mask_dir: Path | str) -> Optional[np.ndarray]:
     if keep.shape != (view.camera.height, view.camera.width):
         raise SceneError(f"{path}: mask is {keep.shape[1]}x{keep.shape[0]} but its image's COLMAP camera is "
                          f"{view.camera.width}x{view.camera.height}")
-    ucam = view.undistorted_camera
-    if not view.needs_undistortion and (ucam.width, ucam.height) == (keep.shape[1], keep.shape[0]):
-        return keep
-    if view._maps is None:
-        view._maps = undistortion_maps(view.camera, ucam)
-    map_x, map_y = view._maps
-    out = cv2.remap(keep.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out > 0
+    return to_undistorted_grid(view, keep.astype(np.uint8), cv2.INTER_NEAREST) > 0
 
 
 def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:

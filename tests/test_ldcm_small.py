@@ -195,7 +195,7 @@ def test_cli_exports_ldcm_small_that_the_refiner_runs(tmp_path):
     sparse[::9, ::9] = 3.0
     image = np.full((h, w, 3), 128, np.uint8)
     res = ref.refine(image, sparse, coarse, np.array([[80.0, 0, 45], [0, 80.0, 35], [0, 0, 1]]))
-    # the untrained network's depth correction is zero-initialised: it returns the coarse depth
-    np.testing.assert_allclose(res.depth, coarse, rtol=1e-5)
+    # the untrained network's depth correction starts near zero: it returns the coarse depth
+    np.testing.assert_allclose(res.depth, coarse, rtol=0.02)
     r = CliRunner().invoke(cli, ["export-onnx", str(tmp_path / "no_run"), str(out), "--arch", "ldcm-small"])
     assert r.exit_code != 0 and "training run" in r.output

@@ -86,6 +86,18 @@ def example_inputs(height: int, width: int, *, seed: int = 0, density: float = 0
     }
 
 
+def write_metadata(path: "str | Path", meta: dict) -> None:
+    """Replace an ONNX file's ``metadata_props`` with ``meta`` (producer: sfm-densify)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    proto.producer_name = "sfm-densify"
+    onnx.save(proto, str(path))
+
+
 def _check_size(height: int, width: int) -> None:
     # multiples of the ViT patch; >= 56 so the depth encoder's stride-32 stage has a pixel
     if height % 14 or width % 14 or height < 56 or width < 56:
@@ -151,7 +163,6 @@ def export_ldcm_onnx(
     -------
     ExportResult
     """
-    import onnx
     import torch
 
     out_path = Path(out_path)
@@ -194,12 +205,7 @@ def export_ldcm_onnx(
     if checkpoint_path is not None:
         meta[META_PREFIX + "checkpoint_sha256"] = file_sha256(checkpoint_path)
     meta.update({str(k): str(v) for k, v in (extra_metadata or {}).items()})
-    proto = onnx.load(str(out_path))
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        proto.metadata_props.add(key=k, value=v)
-    proto.producer_name = "sfm-densify"
-    onnx.save(proto, str(out_path))
+    write_metadata(out_path, meta)
     result = ExportResult(out_path, meta)
     if check:
         import onnxruntime as ort

@@ -18,7 +18,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..models.export import CONTRACT_VERSION, ExportResult, example_inputs
+from ..models.export import CONTRACT_VERSION, ExportResult, example_inputs, write_metadata
 from ..models.onnx_model import (
     META_CONTRACT,
     META_FAMILY,
@@ -81,8 +81,6 @@ def export_model(model: LDCMSmall, out_path: "Path | str", *, provenance: Option
     check : run onnxruntime and PyTorch on random inputs of ``check_size`` (pixels) and
         of a second size, and report the largest difference.
     """
-    import onnx
-
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + ".tmp")
@@ -113,12 +111,7 @@ def export_model(model: LDCMSmall, out_path: "Path | str", *, provenance: Option
         META_PREFIX + "torch_version": torch.__version__,
         META_PREFIX + "provenance": json.dumps(provenance or {}, sort_keys=True, default=str),
     }
-    proto = onnx.load(str(tmp))
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        proto.metadata_props.add(key=k, value=v)
-    proto.producer_name = "sfm-densify"
-    onnx.save(proto, str(tmp))
+    write_metadata(tmp, meta)
     tmp.replace(out_path)
     result = ExportResult(out_path, meta)
     if check:

@@ -140,7 +140,10 @@ class LDCMSmall(nn.Module):
         self.head2 = _conv(hw, hw)
         self.out_depth = _conv(hw, 1)
         self.out_fov = nn.Linear(c[-1], 1)
-        nn.init.zeros_(self.out_depth.weight)  # start as the coarse depth
+        # start close to the coarse depth, but not exactly: with all-zero weights the L1 losses'
+        # sign gradients keep them oscillating around 0 and no gradient reaches the layers
+        # before (measured: no change of the validation REL in 500 steps)
+        nn.init.normal_(self.out_depth.weight, std=1e-3)
         nn.init.zeros_(self.out_depth.bias)
         nn.init.zeros_(self.out_fov.weight)
         nn.init.constant_(self.out_fov.bias, -0.35)  # tan(half FOV) ~ 0.7 at the start
