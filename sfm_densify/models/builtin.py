@@ -16,7 +16,7 @@ WEIGHTS_DIR = Path(__file__).with_name("weights")
 
 #: built-in refiner name -> (file in ``weights/``, sha256)
 BUILTIN_REFINER_FILES = {
-    "ldcm-small": ("ldcm_small.onnx", "0" * 64),
+    "ldcm-small": ("ldcm_small.onnx", "434b3d3621a64982e048c5fb59617e3056c107f5ecfebeb489d1d1d8d4d93365"),
 }
 
 

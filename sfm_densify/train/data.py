@@ -406,10 +406,11 @@ class FrameSet:
     def __len__(self) -> int:
         return len(self.arrays["gt"])
 
-    def batch(self, indices, rng: Optional[np.random.Generator] = None) -> dict:
+    def batch(self, indices, rng: Optional[np.random.Generator] = None, crop: Optional[tuple] = None) -> dict:
         """Arrays for the network: image (N, 3, h, w) in [0, 1], sparse_depth, sparse_mask,
         coarse_depth, gt_depth (N, 1, h, w), gt_rays (N, 2, h, w), depth_scale (N,).
-        With ``rng``: augmented (colour, blur, JPEG, horizontal flip)."""
+        With ``rng``: augmented (colour, blur, JPEG, horizontal flip) and, with ``crop`` =
+        (h, w), a random window of that size of each stored frame."""
         from ..models.processing import sparse_median
 
         out = {k: [] for k in ("image", "sparse_depth", "sparse_mask", "coarse_depth", "gt_depth", "gt_rays",
@@ -417,6 +418,15 @@ class FrameSet:
         for i in indices:
             img, gt = self.arrays["image"][i], self.arrays["gt"][i]
             sp, co, K = self.arrays["sparse"][i], self.arrays["coarse"][i], self.arrays["K"][i].astype(np.float64)
+            fits = crop is not None and crop[0] <= gt.shape[0] and crop[1] <= gt.shape[1]
+            if rng is not None and fits and tuple(crop) != gt.shape:
+                y = int(rng.integers(0, gt.shape[0] - crop[0] + 1))
+                x = int(rng.integers(0, gt.shape[1] - crop[1] + 1))
+                win = (slice(y, y + crop[0]), slice(x, x + crop[1]))
+                img, gt, sp, co = img[win], gt[win], sp[win], co[win]
+                K = K.copy()
+                K[0, 2] -= x
+                K[1, 2] -= y
             h, w = gt.shape
             if rng is not None:
                 img = augment_image(img, rng)

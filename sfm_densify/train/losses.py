@@ -85,6 +85,16 @@ def normal_loss(points: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, *,
     return _masked_mean(angle, ok)
 
 
+def log_depth_l2(log_depth: torch.Tensor, gt_depth: torch.Tensor, depth_scale: torch.Tensor,
+                 valid: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the log depth (an auxiliary term, not the paper's): its
+    gradient grows with the error, so the few pixels the coarse depth gets badly wrong
+    (depth edges) steer the start of training; the L1 terms alone hold the correction
+    at zero there (measured: no change of the validation REL in 500 steps)."""
+    target = torch.log(gt_depth.clamp_min(1e-6) / depth_scale.view(-1, 1, 1, 1))
+    return _masked_mean((log_depth - target) ** 2, valid)
+
+
 def ray_loss(rays: torch.Tensor, gt_rays: torch.Tensor) -> torch.Tensor:
     """Mean L1 between predicted and true rays (x/z, y/z), (N, 2, H, W)."""
     return (rays - gt_rays).abs().mean()
@@ -92,8 +102,10 @@ def ray_loss(rays: torch.Tensor, gt_rays: torch.Tensor) -> torch.Tensor:
 
 def total_loss(log_depth: torch.Tensor, rays: torch.Tensor, gt_depth: torch.Tensor, gt_rays: torch.Tensor,
                valid: torch.Tensor, depth_scale: torch.Tensor, *, w_local: float = 1.0, w_normal: float = 0.1,
-               w_ray: float = 0.1, generator: torch.Generator = None) -> tuple[torch.Tensor, dict]:
-    """The weighted sum ``global + w_local local + w_normal normal + w_ray ray`` and its parts.
+               w_ray: float = 0.1, w_log_l2: float = 0.0,
+               generator: torch.Generator = None) -> tuple[torch.Tensor, dict]:
+    """The weighted sum ``global + w_local local + w_normal normal + w_ray ray + w_log_l2
+    log_l2`` and its parts.
 
     Parameters
     ----------
@@ -108,6 +120,8 @@ def total_loss(log_depth: torch.Tensor, rays: torch.Tensor, gt_depth: torch.Tens
     parts = {"global": global_loss(pred, gt, valid),
              "local": local_loss(pred, gt, valid, generator=generator),
              "normal": normal_loss(pred, gt, valid),
-             "ray": ray_loss(rays, gt_rays)}
-    total = parts["global"] + w_local * parts["local"] + w_normal * parts["normal"] + w_ray * parts["ray"]
+             "ray": ray_loss(rays, gt_rays),
+             "log_l2": log_depth_l2(log_depth, gt_depth, depth_scale, valid)}
+    total = (parts["global"] + w_local * parts["local"] + w_normal * parts["normal"] + w_ray * parts["ray"]
+             + w_log_l2 * parts["log_l2"])
     return total, {k: float(v.detach()) for k, v in parts.items()}

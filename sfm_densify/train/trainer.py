@@ -31,7 +31,7 @@ from .network import LDCMSmall, LDCMSmallConfig, count_parameters
 
 logger = logging.getLogger(__name__)
 
-CSV_FIELDS = ("step", "lr", "loss", "global", "local", "normal", "ray", "seconds", "val_rel_coarse",
+CSV_FIELDS = ("step", "lr", "loss", "global", "local", "normal", "ray", "log_l2", "seconds", "val_rel_coarse",
               "val_rel_refined")
 
 
@@ -46,10 +46,13 @@ class TrainConfig:
     lr : peak learning rate (AdamW), reached after ``warmup`` of the steps, then cosine to
         ``lr_min``.
     weight_decay, grad_clip : AdamW decoupled weight decay; gradient-norm clip.
-    w_local, w_normal, w_ray : loss weights (``global`` has 1).
+    w_local, w_normal, w_ray, w_log_l2 : loss weights (``global`` has 1; ``log_l2`` is the
+        auxiliary squared log-depth error, :func:`.losses.log_depth_l2`).
     seed : seeds the initial weights, the batches and the loss's anchors.
     log_every, val_every, ckpt_every : steps between CSV rows, validation passes, checkpoints.
     threads : CPU threads for torch (0: torch's default).
+    crop : (h, w) random window of each stored frame per step (None: the whole frame);
+        smaller windows give more frames per step for the same compute.
     """
 
     steps: int = 4000
@@ -62,6 +65,8 @@ class TrainConfig:
     w_local: float = 1.0
     w_normal: float = 0.1
     w_ray: float = 0.1
+    w_log_l2: float = 2.0
+    crop: Optional[tuple] = (160, 224)
     seed: int = 0
     log_every: int = 10
     val_every: int = 250
@@ -197,7 +202,8 @@ def fit(data_dir: Path | str, run_dir: Path | str, cfg: TrainConfig = TrainConfi
     config_path = run / "config.json"
     if config_path.exists():
         old = json.loads(config_path.read_text())
-        if old.get("train") != asdict(cfg) or old.get("network") != net.to_dict():
+        same = json.loads(json.dumps(asdict(cfg))) == old.get("train")
+        if not same or old.get("network") != net.to_dict():
             raise ValueError(f"{config_path}: this run was started with other settings; use another run folder")
     torch.manual_seed(cfg.seed)
     model = LDCMSmall(net).to(device)
@@ -234,7 +240,8 @@ def fit(data_dir: Path | str, run_dir: Path | str, cfg: TrainConfig = TrainConfi
                total=cfg.steps)
     for step in bar:
         rng = np.random.default_rng([cfg.seed, step])
-        b = _tensors(train.batch(rng.integers(0, len(train), cfg.batch), rng), device)
+        b = _tensors(train.batch(rng.integers(0, len(train), cfg.batch), rng,
+                                 crop=tuple(cfg.crop) if cfg.crop else None), device)
         gen = torch.Generator(device="cpu").manual_seed(cfg.seed * 1_000_003 + step)
         lr = learning_rate(cfg, step)
         for g in opt.param_groups:
@@ -243,7 +250,8 @@ def fit(data_dir: Path | str, run_dir: Path | str, cfg: TrainConfig = TrainConfi
                                               b["depth_scale"])
         valid = (b["gt_depth"] > 0) & (b["coarse_depth"] > 0)
         loss, parts = total_loss(log_depth, rays, b["gt_depth"], b["gt_rays"], valid, b["depth_scale"],
-                                 w_local=cfg.w_local, w_normal=cfg.w_normal, w_ray=cfg.w_ray, generator=gen)
+                                 w_local=cfg.w_local, w_normal=cfg.w_normal, w_ray=cfg.w_ray,
+                                 w_log_l2=cfg.w_log_l2, generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
