@@ -189,7 +189,9 @@ def example(ctx, out_dir: Path, scene: str, example_seed: int, overwrite: bool, 
     fusion = result.report.get("fusion", {})
     click.echo("\n".join(_depth_summary(result.report.get("depth", {})) + [
         f"point cloud: {result.fused_ply} ({fusion.get('fused_points', 0)} points)",
-        f"report: {result.out_dir / 'report.json'}"]))
+        f"report: {result.out_dir / 'report.json'}",
+        f"preview (image | depth | confidence | error vs ground truth; the cloud from two cameras): "
+        f"{result.out_dir / 'preview.jpg'}"]))
     click.echo("\nagainst the ground truth (depth per view; fused points after a Sim3 to the GT frame):")
     click.echo(format_table(metrics["rows"]))
     return EXIT_OK

@@ -281,6 +281,9 @@ class FusionConfig(_Section):
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
+    preview: bool = option(
+        True, "Write OUT/preview.jpg: a few views as image | depth | confidence, and the fused cloud "
+              "rendered from two SfM cameras.", flag="--preview/--no-preview")
     mesh_clean: bool = option(
         False, "Clean the mesh: remove degenerate and duplicated triangles and connected components with "
                "fewer than 1% of the triangles.", flag="--mesh-clean/--no-mesh-clean")

@@ -132,6 +132,26 @@ class Result:
         """``OUT/depth/<image name>.npy``."""
         return Workspace(self.out_dir).depth_paths(image_name)[0]
 
+    def dense_reconstruction(self, max_points: Optional[int] = None) -> pycolmap.Reconstruction:
+        """The output cameras and poses (``OUT/sparse``, undistorted PINHOLE, output units)
+        with the fused points as ``points3D`` (colours kept, no tracks), for pipelines that
+        stay in memory. ``max_points`` keeps an evenly spaced subset."""
+        import open3d as o3d
+
+        rec = pycolmap.Reconstruction(str(self.out_dir / "sparse"))
+        if self.fused_ply is None or not Path(self.fused_ply).exists():
+            return rec
+        pcd = o3d.io.read_point_cloud(str(self.fused_ply))
+        pts = np.asarray(pcd.points)
+        cols = np.asarray(pcd.colors) if pcd.has_colors() else np.zeros((len(pts), 3))
+        if max_points is not None and len(pts) > max_points:
+            keep = np.round(np.linspace(0, len(pts) - 1, max_points)).astype(int)
+            pts, cols = pts[keep], cols[keep]
+        rgb = np.clip(np.round(cols * 255), 0, 255).astype(np.uint8)
+        for p, c in zip(pts, rgb):
+            rec.add_point3D(p, pycolmap.Track(), c)
+        return rec
+
 
 # ---------------------------------------------------------------------------- one view
 
@@ -820,6 +840,13 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
     ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"])
     fused = ws / "fused.ply"
+    if fcfg.preview and summary["fused_points"] > 0:
+        from .preview import write_preview
+
+        t0 = time.perf_counter()
+        write_preview(ws.root, image_dir)
+        summary["timings_s"]["preview"] = time.perf_counter() - t0
+        ws.update_report(fusion=summary)
     formats = parse_formats(fcfg.export)
     if formats and summary["fused_points"] > 0:
         t0 = time.perf_counter()

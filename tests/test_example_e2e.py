@@ -64,3 +64,29 @@ def test_fscore_and_depth_against_ground_truth(densified, evaluator):
     assert row["2%"]["precision"] > P2_MIN
     assert row["rel"] < REL_MAX
     assert row["coverage"] > COVERAGE_MIN
+
+
+def test_example_writes_a_preview_with_an_error_column(tiny_example):
+    import cv2
+
+    from sfm_densify.demo.example import run_example
+
+    _, result, metrics = run_example(tiny_example.root, scene="tiny", seed=0, preset="fast", progress=False)
+    sheet = cv2.imread(str(result.out_dir / "preview.jpg"))
+    # 4 views of 320x240 shown 180 px high (240 px wide): image | depth | confidence | error
+    assert sheet.shape[1] == 4 * 240 + 3 * 4
+    assert sheet.shape[0] == 5 * 180 + 4 * 4
+    error_tile = sheet[:180, 3 * 244:3 * 244 + 240, ::-1].astype(float)
+    # the tile is the relative error of the first view against the ground truth, colour-mapped
+    from sfm_densify.demo.evaluate import Evaluator
+    from sfm_densify.preview import _fit, error_colormap
+
+    first = next(iter(json.loads((result.out_dir / "cameras.json").read_text())))
+    d = np.load(result.depth_path(first)).astype(float)
+    g = Evaluator(tiny_example).gt_depths_sfm_units()[first].astype(float)
+    err = np.full(d.shape, np.nan)
+    ok = (d > 0) & (g > 0)
+    err[ok] = np.abs(d[ok] - g[ok]) / g[ok]
+    expect = _fit(error_colormap(err), 180).astype(float)
+    assert np.mean(np.abs(error_tile - expect)) < 12  # JPEG-level differences only
+    assert metrics["rows"]

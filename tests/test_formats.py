@@ -210,3 +210,29 @@ def test_georeferenced_scene_keeps_millimetres(tmp_path):
     voxel = a.report["fusion"]["params"]["voxel_size"]
     dist, _ = cKDTree(pa).query(pb)
     assert np.quantile(dist, 0.99) < 0.1 * voxel
+
+
+def test_preview_sheet_and_dense_reconstruction(tmp_path):
+    from sfm_densify.preview import depth_colormap, render_points
+
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4, n_points=400)
+    r = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "out", preset="fast", mesh=False,
+                            progress=False)
+    sheet = cv2.imread(str(r.out_dir / "preview.jpg"))
+    # 4 view rows and a row of two cloud renders, each 180 px high with 4 px gaps
+    assert sheet.shape[0] == 5 * 180 + 4 * 4
+    rec = r.dense_reconstruction()
+    n = r.report["fusion"]["fused_points"]
+    assert len(rec.points3D) == n and len(rec.images) == len(p.names)
+    z = np.array([pt.xyz[2] for pt in rec.points3D.values()])
+    assert np.median(np.abs(z - p.plane_z)) < 0.02 * p.plane_z
+    assert len(r.dense_reconstruction(max_points=100).points3D) == 100
+    # the render puts a point where its camera projects it
+    K = np.array([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]])
+    T = np.hstack([np.eye(3), np.zeros((3, 1))])
+    img = render_points(np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 4.0]]), np.array([[1, 0, 0], [0, 0, 1.0]]), K, T,
+                        30, 40, radius=0)
+    assert tuple(img[15, 20]) == (255, 0, 0)  # the nearer (red) point wins the pixel
+    assert (img == 255).all(axis=2).sum() == 30 * 40 - 1
+    cm = depth_colormap(np.array([[1.0, 2.0, 0.0]]))
+    assert tuple(cm[0, 2]) == (0, 0, 0) and not np.array_equal(cm[0, 0], cm[0, 1])

@@ -430,4 +430,27 @@ def run_example(out_dir, *, scene: str = "standard", seed: int = 0, evaluate: bo
 
         metrics = evaluate_output(built, Path(result.out_dir))
         (Path(result.out_dir) / "evaluation.json").write_text(json.dumps(metrics, indent=1))
+        if result.report.get("fusion", {}).get("fused_points"):
+            write_error_preview(built, result)
     return built, result, metrics
+
+
+def write_error_preview(built: "ExampleScene", result) -> Path:
+    """``OUT/preview.jpg`` with a fourth column: |depth - ground truth| / ground truth
+    (0-10%, black where either has no depth), the ground truth brought to the output's
+    units through the Sim3 of the evaluation."""
+    from ..preview import write_preview
+    from .evaluate import Evaluator
+
+    gts = Evaluator(built).gt_depths_sfm_units()
+    scale = float(result.report.get("scale", 1.0) or 1.0)
+
+    def rel_error_of(name: str) -> np.ndarray:
+        d = np.load(result.depth_path(name)).astype(np.float64)
+        g = gts[name].astype(np.float64) * scale
+        err = np.full(d.shape, np.nan)
+        ok = (d > 0) & (g > 0)
+        err[ok] = np.abs(d[ok] - g[ok]) / g[ok]
+        return err
+
+    return write_preview(result.out_dir, built.image_dir, rel_error_of=rel_error_of)

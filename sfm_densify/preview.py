@@ -1,0 +1,178 @@
+"""Pictures to judge a run by eye: a contact sheet of views and renders of the fused cloud.
+
+``OUT/preview.jpg`` (written by the fusion stage unless ``--no-preview``): one row per
+sampled view, image | depth (colour-mapped, near = warm) | confidence (grey) [| error,
+where ground truth exists]; below, the fused cloud rendered from two of the SfM cameras
+(z-buffered point splats, no display needed). JPEG through OpenCV, which needs no zlib.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+
+def depth_colormap(depth: np.ndarray, lo: Optional[float] = None, hi: Optional[float] = None) -> np.ndarray:
+    """(H, W) depth -> (H, W, 3) uint8 RGB (OpenCV's turbo, near = red); no depth = black.
+
+    ``lo`` / ``hi`` default to the 2nd and 98th percentiles of the valid depths.
+    """
+    import cv2
+
+    ok = np.isfinite(depth) & (depth > 0)
+    out = np.zeros(depth.shape + (3,), np.uint8)
+    if not ok.any():
+        return out
+    lo = float(np.percentile(depth[ok], 2)) if lo is None else lo
+    hi = float(np.percentile(depth[ok], 98)) if hi is None else hi
+    t = np.clip((depth - lo) / max(hi - lo, 1e-12), 0, 1)
+    grey = np.round(255 * (1 - t)).astype(np.uint8)
+    rgb = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)[..., ::-1]
+    out[ok] = rgb[ok]
+    return out
+
+
+def error_colormap(rel_error: np.ndarray, vmax: float = 0.1) -> np.ndarray:
+    """(H, W) relative error (0 = none / not scored as NaN) -> (H, W, 3) uint8 RGB, 0 to
+    ``vmax`` from dark to bright (OpenCV's inferno); NaN = black."""
+    import cv2
+
+    ok = np.isfinite(rel_error)
+    grey = np.round(255 * np.clip(np.where(ok, rel_error, 0) / vmax, 0, 1)).astype(np.uint8)
+    rgb = cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO)[..., ::-1].copy()
+    rgb[~ok] = 0
+    return rgb
+
+
+def render_points(points: np.ndarray, colors: Optional[np.ndarray], K: np.ndarray, cam_from_world: np.ndarray,
+                  height: int, width: int, radius: int = 1) -> np.ndarray:
+    """Z-buffered splats of (N, 3) world points seen by a pinhole camera; (H, W, 3) uint8.
+
+    ``colors`` (N, 3) in [0, 1] (None: shaded by depth). Each point covers a
+    (2 radius + 1)^2 square; the nearest point wins each pixel. White background.
+    """
+    img = np.full((height, width, 3), 255, np.uint8)
+    if len(points) == 0:
+        return img
+    Xc = points @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    z = Xc[:, 2]
+    front = z > 1e-9
+    u = np.floor(K[0, 0] * Xc[front, 0] / z[front] + K[0, 2]).astype(np.int64)
+    v = np.floor(K[1, 1] * Xc[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+    zf = z[front]
+    if colors is not None and len(colors) == len(points):
+        col = np.clip(np.round(np.asarray(colors)[front] * 255), 0, 255).astype(np.uint8)
+    else:
+        col = depth_colormap(zf[None, :])[0]
+    zbuf = np.full((height, width), np.inf)
+    order = np.argsort(-zf, kind="stable")  # far first, near overwrite
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            uu, vv = u[order] + dx, v[order] + dy
+            inside = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+            uu, vv, zz, cc = uu[inside], vv[inside], zf[order][inside], col[order][inside]
+            nearer = zz < zbuf[vv, uu]
+            # within one pass the later (nearer) write wins for repeated pixels
+            zbuf[vv[nearer], uu[nearer]] = zz[nearer]
+            img[vv[nearer], uu[nearer]] = cc[nearer]
+    return img
+
+
+def _fit(img: np.ndarray, height: int) -> np.ndarray:
+    import cv2
+
+    if img.shape[0] == height:
+        return img
+    w = max(1, int(round(img.shape[1] * height / img.shape[0])))
+    return cv2.resize(img, (w, height), interpolation=cv2.INTER_AREA)
+
+
+def contact_sheet(rows: Sequence[Sequence[np.ndarray]], tile_height: int = 180, gap: int = 4) -> np.ndarray:
+    """Tiles (each (h, w, 3) uint8 RGB or (h, w) uint8 grey) laid out row by row at one
+    height; (H, W, 3) uint8 RGB on white."""
+    lines = []
+    for row in rows:
+        tiles = [_fit(np.repeat(t[..., None], 3, 2) if t.ndim == 2 else t, tile_height) for t in row]
+        parts = []
+        for t in tiles:
+            parts += [t, np.full((tile_height, gap, 3), 255, np.uint8)]
+        lines.append(np.concatenate(parts[:-1], axis=1) if parts else np.zeros((tile_height, 1, 3), np.uint8))
+    width = max(line.shape[1] for line in lines)
+    out = []
+    for line in lines:
+        pad = np.full((line.shape[0], width - line.shape[1], 3), 255, np.uint8)
+        out += [np.concatenate([line, pad], axis=1), np.full((gap, width, 3), 255, np.uint8)]
+    return np.concatenate(out[:-1], axis=0)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def sample_views(names: Sequence[str], count: int = 4) -> list[str]:
+    """``count`` names spread evenly over ``names`` (first and last included)."""
+    if len(names) <= count:
+        return list(names)
+    idx = np.unique(np.round(np.linspace(0, len(names) - 1, count)).astype(int))
+    return [names[i] for i in idx]
+
+
+def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4, tile_height: int = 180):
+    """Write ``OUT/preview.jpg`` from a finished run's files; returns its path (None when
+    the run has no depth map).
+
+    Parameters
+    ----------
+    out_dir : the run's output folder (``cameras.json``, ``depth/``, ``confidence/``,
+        ``fused.ply``).
+    image_dir : the images (None: the folder recorded in ``run.json``; without images the
+        image column is grey).
+    rel_error_of : optional ``name -> (H, W)`` relative depth error (NaN where not scored),
+        e.g. against ground truth; adds an error column (0-10%).
+    views : rows of the sheet.
+    """
+    import open3d as o3d
+
+    from .imageio import read_png
+    from .scene import SceneError, load_view_image, view_from_record
+    from .workspace import CAMERAS_FILE, RUN_FILE, Workspace
+
+    ws = Workspace(out_dir)
+    cameras = ws.read_json(CAMERAS_FILE) or {}
+    names = [n for n in cameras if ws.depth_paths(n)[0].exists()]
+    if not names:
+        return None
+    if image_dir is None:
+        run = ws.read_json(RUN_FILE, {}) or {}
+        image_dir = (run.get("inputs") or {}).get("image_dir") if isinstance(run.get("inputs"), dict) else None
+    rows, picked = [], sample_views(names, views)
+    for name in picked:
+        view = view_from_record(name, cameras[name])
+        depth = np.load(ws.depth_paths(name)[0])
+        try:
+            rgb = load_view_image(view, image_dir) if image_dir else None
+        except SceneError:
+            rgb = None
+        row = [rgb if rgb is not None else np.full(depth.shape + (3,), 128, np.uint8), depth_colormap(depth)]
+        conf = ws.confidence_path(name)
+        row.append(read_png(conf) if conf.exists() else np.zeros(depth.shape, np.uint8))
+        if rel_error_of is not None:
+            row.append(error_colormap(rel_error_of(name)))
+        rows.append(row)
+    fused = ws / "fused.ply"
+    if fused.exists():
+        pcd = o3d.io.read_point_cloud(str(fused))
+        pts = np.asarray(pcd.points)
+        cols = np.asarray(pcd.colors) if pcd.has_colors() else None
+        renders = []
+        for name in (picked[0], picked[len(picked) // 2]):
+            v = view_from_record(name, cameras[name])
+            renders.append(render_points(pts, cols, v.K, np.asarray(v.cam_from_world), v.height, v.width))
+        rows.append(renders)
+    return ws.write_bytes("preview.jpg", encode_jpeg(contact_sheet(rows, tile_height)))
