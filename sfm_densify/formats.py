@@ -16,7 +16,7 @@ writes one subfolder of ``OUT`` through the :class:`~sfm_densify.workspace.Works
 ``3dgs/``
     ``images/``; ``sparse/0/{cameras,images,points3D}.bin`` with the fused points
     (voxel-downsampled to at most ``points`` points) as ``points3D``;
-    ``depths/<stem>.png`` inverse depth as uint16; ``sparse/0/depth_params.json``
+    ``depths/<name without extension>.png`` inverse depth as uint16; ``sparse/0/depth_params.json``
     (:func:`inverse_depth_png`).
 ``nerfstudio/``
     ``transforms.json`` (OpenGL camera axes and the world axes permuted as nerfstudio's
@@ -308,8 +308,8 @@ class FormatWriter:
         params, scales = {}, []
         for name in self.names:
             png, scale = inverse_depth_png(self.load_depth(name))
-            base = PurePosixPath(name).name.split(".")[0]  # 3DGS looks depths up by this stem
-            self.ws.write_bytes(f"3dgs/depths/{base}.png", encode_png(png))
+            # 3DGS looks both up by the image name without its extension (sub-folders kept)
+            self.ws.write_bytes(f"3dgs/depths/{_stem(name)}.png", encode_png(png))
             params[_stem(name)] = {"scale": scale, "offset": 0.0}
             scales.append(scale)
         med = float(np.median(scales)) if scales else 1.0
