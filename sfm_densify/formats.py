@@ -35,6 +35,7 @@ import numpy as np
 
 from . import export
 from .geometry import depth_to_camera_points
+from .errors import DensifyError
 from .imageio import encode_png
 
 logger = logging.getLogger(__name__)
@@ -112,9 +113,15 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def inverse_depth_png(depth: np.ndarray) -> tuple[np.ndarray, float]:
-    """3DGS depth PNG of a depth map: ``png = round(inv_depth * c * 65535)`` with ``c`` so
-    that the 99.9th percentile of the inverse depth maps to 1 (larger values clip).
+def inverse_depth_p999(depth: np.ndarray) -> float:
+    """99.9th percentile of a depth map's inverse depth (0 when it has none)."""
+    ok = depth > 0
+    return float(np.percentile(1.0 / depth[ok], 99.9)) if ok.any() else 0.0
+
+
+def inverse_depth_png(depth: np.ndarray, inv_max: Optional[float] = None) -> tuple[np.ndarray, float]:
+    """3DGS depth PNG of a depth map: ``png = round(inv_depth * c * 65535)`` with
+    ``c = 1 / inv_max`` (default: the map's own 99.9th percentile; larger values clip).
 
     Returns
     -------
@@ -125,9 +132,10 @@ def inverse_depth_png(depth: np.ndarray) -> tuple[np.ndarray, float]:
     ok = depth > 0
     inv = np.zeros(depth.shape, np.float64)
     inv[ok] = 1.0 / depth[ok]
-    if not ok.any():
+    inv_max = inverse_depth_p999(depth) if inv_max is None else inv_max
+    if not ok.any() or inv_max <= 0:
         return np.zeros(depth.shape, np.uint16), 1.0
-    c = 1.0 / float(np.percentile(inv[ok], 99.9))
+    c = 1.0 / inv_max
     png = np.clip(np.round(inv * c * 65535.0), 0, 65535).astype(np.uint16)
     return png, 65536.0 / (65535.0 * c)
 
@@ -273,7 +281,7 @@ class FormatWriter:
         pm = []
         for name in self.names:
             src = [m for m in self.neighbours.get(name, []) if m in self.views]
-            pm += [name, ", ".join(src) if src else "__auto__, 20"]
+            pm += [name, ", ".join(src) if src else "__all__"]  # the model has no points for __auto__
         self.ws.write_bytes("colmap/stereo/patch-match.cfg", ("\n".join(pm) + "\n").encode())
         self.ws.write_bytes("colmap/stereo/fusion.cfg", ("\n".join(self.names) + "\n").encode())
         cams = [(self.views[n].K, np.asarray(self.views[n].cam_from_world), self.views[n].height,
@@ -284,16 +292,25 @@ class FormatWriter:
         return {"images": len(self.names), "points": int(len(self.points)),
                 "points_seen": int(sum(1 for s in seen if s))}
 
+    def _check_stems(self, fmt: str) -> None:
+        seen: dict[str, str] = {}
+        for name in self.names:
+            other = seen.setdefault(_stem(name), name)
+            if other != name:
+                raise DensifyError(f"--export {fmt}: images {other!r} and {name!r} would share the depth file "
+                                   f"{_stem(name)}.png; rename one")
+
     def gaussian_splatting(self, max_points: int) -> dict:
         import open3d as o3d
 
+        self._check_stems("3dgs")
         self._images("3dgs")
         pts, cols = self.points, self.colors
         if len(pts) > max_points:
             pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
             if cols is not None:
                 pcd.colors = o3d.utility.Vector3dVector(cols)
-            lo, hi = 0.0, float(np.linalg.norm(pts.max(0) - pts.min(0)))
+            lo, hi = 0.0, max(float(np.linalg.norm(pts.max(0) - pts.min(0))), 1e-9)
             best = None
             for _ in range(20):  # the smallest voxel (bisection) that leaves <= max_points
                 mid = 0.5 * (lo + hi)
@@ -302,12 +319,19 @@ class FormatWriter:
                     hi, best = mid, down
                 else:
                     lo = mid
-            pts = np.asarray(best.points)
-            cols = np.asarray(best.colors) if cols is not None else None
+            if best is None:  # even one voxel over the whole cloud leaves too many: evenly spaced
+                keep = np.round(np.linspace(0, len(pts) - 1, max_points)).astype(int)
+                pts, cols = pts[keep], (cols[keep] if cols is not None else None)
+            else:
+                pts = np.asarray(best.points)
+                cols = np.asarray(best.colors) if cols is not None else None
         self._model("3dgs/sparse/0", pts, cols)
         params, scales = {}, []
+        # one quantum for every view: 3DGS drops a view's depth when its scale is more than
+        # 5x off the median scale, which per-view quanta would cause for close-ups
+        inv_max = max(inverse_depth_p999(self.load_depth(n)) for n in self.names)
         for name in self.names:
-            png, scale = inverse_depth_png(self.load_depth(name))
+            png, scale = inverse_depth_png(self.load_depth(name), inv_max)
             # 3DGS looks both up by the image name without its extension (sub-folders kept)
             self.ws.write_bytes(f"3dgs/depths/{_stem(name)}.png", encode_png(png))
             params[_stem(name)] = {"scale": scale, "offset": 0.0}
@@ -319,12 +343,15 @@ class FormatWriter:
         return {"images": len(self.names), "points": int(len(pts)), "med_scale": med}
 
     def nerfstudio(self) -> dict:
+        self._check_stems("nerfstudio")
         self._images("nerfstudio")
-        frames = []
+        frames, too_far = [], 0
         for name in self.names:
             v = self.views[name]
             rel = f"depths/{_stem(name)}.png"
-            self.ws.write_bytes(f"nerfstudio/{rel}", encode_png(millimetre_png(self.load_depth(name))))
+            depth = self.load_depth(name)
+            too_far += int((depth > 65.535).sum())
+            self.ws.write_bytes(f"nerfstudio/{rel}", encode_png(millimetre_png(depth)))
             frames.append({
                 "file_path": f"images/{name}", "depth_file_path": rel,
                 "transform_matrix": opengl_camera_to_world(np.asarray(v.cam_from_world)).tolist(),
@@ -337,4 +364,7 @@ class FormatWriter:
                "cy": float(first.K[1, 2]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
                "frames": frames, "applied_transform": NERFSTUDIO_APPLIED_TRANSFORM.tolist()}
         self.ws.write_json("nerfstudio/transforms.json", doc)
-        return {"frames": len(frames)}
+        if too_far:
+            logger.warning("nerfstudio export: %d depth pixels beyond 65.535 units stored as 0 (uint16 millimetres); "
+                           "pass --scale to write metres, or a smaller unit", too_far)
+        return {"frames": len(frames), "pixels_beyond_65535_mm": too_far}

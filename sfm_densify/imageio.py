@@ -66,9 +66,11 @@ def zlib_is_safe() -> bool:
         return False
     libz = next((i for i, n in enumerate(objs) if "/libz.so" in n), None)
     core = next((i for i, n in enumerate(objs) if "pycolmap" in n and "_core" in n), None)
-    if libz is None:
-        return False  # loading it now, after a later pycolmap import, is not decided here
-    _SAFE = core is None or libz < core
+    if core is None or libz is None:
+        # no pycolmap yet, or a Python with zlib built in (no libz to capture): safe now,
+        # but not cached, since a later pycolmap import may load libz in its own scope
+        return True
+    _SAFE = libz < core
     return _SAFE
 
 

@@ -37,7 +37,7 @@ import pycolmap
 from . import export
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
-from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, StageOutputError
+from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, SfmDensifyError, StageOutputError
 from .fusion import (FilterRule, FusionView, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
@@ -250,6 +250,10 @@ def make_prior(config: DensifyConfig) -> Prior:
     return load_prior(spec, sha256=config.depth.prior_sha256, providers=_providers(config.device))
 
 
+#: largest network input of the built-in LDCM-small (pixels; 1600 x 1200)
+LDCM_SMALL_MAX_PIXELS = 1600 * 1200
+
+
 def make_refiner(config: DensifyConfig) -> Refiner:
     """The refiner stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
     spec = config.depth.refiner
@@ -263,7 +267,9 @@ def make_refiner(config: DensifyConfig) -> Refiner:
         from .models.builtin import builtin_refiner_file
 
         path, sha256 = builtin_refiner_file(spec)
-        refiner = load_refiner(path, sha256=sha256, providers=_providers(config.device))
+        # a cap on the network input (views above it are scaled down inside the adapter)
+        refiner = load_refiner(path, sha256=sha256, providers=_providers(config.device),
+                               max_pixels=LDCM_SMALL_MAX_PIXELS)
         refiner.name = "ldcm-small"
         return refiner
     return load_refiner(spec, sha256=config.depth.refiner_sha256, providers=_providers(config.device))
@@ -459,22 +465,25 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
         raise SceneError(f"{image_dir}: image folder not found")
     rec, model_dir, rec_input = _load_reconstruction(reconstruction, cfg.depth.model_index)
     check_image_names(im.name for im in rec.images.values())
+    # option files are checked before OUT is created or locked
+    if cfg.depth.mask_dir is not None and not Path(cfg.depth.mask_dir).is_dir():
+        raise ConfigError(f"option mask_dir (--mask-dir): {cfg.depth.mask_dir} is not a folder")
+    listed = None
+    if cfg.depth.image_list is not None:
+        listed = set(read_image_list(cfg.depth.image_list, (im.name for im in rec.images.values() if im.has_pose)))
     inputs = [image_dir] + ([model_dir] if model_dir is not None else [])
     with ws.open(inputs):
-        return _depth_stage(cfg, rec, rec_input, image_dir, ws, overwrite, progress)
+        return _depth_stage(cfg, rec, rec_input, image_dir, ws, overwrite, progress, listed)
 
 
 def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: Workspace, overwrite: bool,
-                 progress: bool) -> DepthStageResult:
+                 progress: bool, listed: Optional[set] = None) -> DepthStageResult:
     from tqdm import tqdm
 
     dcfg = cfg.depth
     scale = dcfg.scale_factor
     t_start = time.perf_counter()
     stats = scene_depth_statistics(rec)
-    listed = None  # checked before anything is written
-    if dcfg.image_list is not None:
-        listed = set(read_image_list(dcfg.image_list, (im.name for im in rec.images.values() if im.has_pose)))
     previous = ws.prepare(cfg.depth_signature(), {**rec_input, "image_dir": str(image_dir.resolve())}, overwrite)
     prior, refiner = make_prior(cfg), make_refiner(cfg)
     held = heldout_point_ids(rec.points3D.keys(), dcfg.holdout_fraction, dcfg.holdout_seed)
@@ -796,15 +805,15 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     centers = {n: camera_center(views[n].cam_from_world) for n in names}
     # the triangulation angle is measured against the views that check the pixel: a depth
     # they cannot constrain is not trusted because some far-away view could have
-    angle_centers = {n: np.array([centers[m] for m in neighbours[n]] or np.zeros((0, 3))).reshape(-1, 3)
+    # far from the origin (georeferenced scenes) Open3D's float32 grid would lose precision:
+    # fuse in a frame shifted by a whole-unit origin, shift the results back in float64
+    origin = fusion_origin([centers[n] for n in names])
+    angle_centers = {n: (np.array([centers[m] for m in neighbours[n]] or np.zeros((0, 3))).reshape(-1, 3) - origin)
                      for n in names}
     rule = FilterRule(min_support=fcfg.min_support, consistency_tol=fcfg.consistency_tol,
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
                       min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
                       single_view_score=fcfg.single_view_score)
-    # far from the origin (georeferenced scenes) Open3D's float32 grid would lose precision:
-    # fuse in a frame shifted by a whole-unit origin, shift the results back in float64
-    origin = fusion_origin([centers[n] for n in names])
     outcome = fuse_views([FusionView(n, views[n].K, shift_pose(views[n].cam_from_world, origin)) for n in names],
                          params,
                          load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
@@ -844,7 +853,10 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
         from .preview import write_preview
 
         t0 = time.perf_counter()
-        write_preview(ws.root, image_dir)
+        try:
+            write_preview(ws.root, image_dir)
+        except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
+            logger.warning("no preview.jpg: %s", exc)
         summary["timings_s"]["preview"] = time.perf_counter() - t0
         ws.update_report(fusion=summary)
     formats = parse_formats(fcfg.export)

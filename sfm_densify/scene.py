@@ -356,7 +356,7 @@ def load_view_mask(view: View, mask_dir: Path | str) -> Optional[np.ndarray]:
         return None
     try:
         raw = read_png(path)
-    except ImageReadError as exc:
+    except (ImageReadError, OSError) as exc:
         raise SceneError(f"{path}: cannot read the mask ({exc})") from exc
     keep = (raw > 0) if raw.ndim == 2 else np.any(raw[..., :3] > 0, axis=2)
     if keep.shape != (view.camera.height, view.camera.width):

@@ -125,6 +125,8 @@ def test_3dgs_depths_and_params(exported):
     params = json.loads((gs / "sparse" / "0" / "depth_params.json").read_text())
     assert sorted(params) == sorted(n.rsplit(".", 1)[0] for n in p.names)
     scales = [v["scale"] for v in params.values()]
+    # one quantum for all views, so no view's scale is far from the median (3DGS drops those)
+    assert max(scales) == min(scales)
     for name in p.names:
         key = name.rsplit(".", 1)[0]
         assert params[key]["offset"] == 0 and params[key]["med_scale"] == pytest.approx(np.median(scales))
@@ -195,9 +197,10 @@ def test_georeferenced_scene_keeps_millimetres(tmp_path):
     far = tmp_path / "far"
     far.mkdir()
     rec.write_binary(str(far))
-    a = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "near_out", preset="fast", mesh=False,
-                            progress=False)
-    b = sfm_densify.densify(far, p.image_dir, tmp_path / "far_out", preset="fast", mesh=False, progress=False)
+    # with the triangulation-angle filter on: its neighbour centres must move with the frame
+    opts = dict(preset="fast", mesh=False, progress=False, min_triangulation_deg=2.0)
+    a = sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / "near_out", **opts)
+    b = sfm_densify.densify(far, p.image_dir, tmp_path / "far_out", **opts)
     assert b.report["fusion"]["origin"] != [0.0, 0.0, 0.0] and a.report["fusion"]["origin"] == [0.0, 0.0, 0.0]
     assert b"property double x" in b.fused_ply.read_bytes()[:400]
     pa = np.asarray(o3d.io.read_point_cloud(str(a.fused_ply)).points)
