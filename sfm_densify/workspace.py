@@ -67,7 +67,7 @@ COMMIT_FILE = "commit.json"
 #: The top-level names this tool writes (a folder holding any of them without a manifest
 #: is not taken over).
 OUTPUTS = ("depth", "confidence", "photometric", "sparse", "fused.ply", "mesh.ply", REPORT_FILE, RUN_FILE,
-           CAMERAS_FILE, VIEWS_FILE, SCENE_STATS_FILE)
+           CAMERAS_FILE, VIEWS_FILE, SCENE_STATS_FILE, "preview.jpg", "colmap", "3dgs", "nerfstudio")
 
 
 # ---------------------------------------------------------------------------- names
