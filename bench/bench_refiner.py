@@ -97,13 +97,15 @@ def linear_interpolation(sparse: np.ndarray) -> np.ndarray:
 
 
 def sparse_input(depth_map: np.ndarray):
-    from sfm_densify.sparse import SparseDepth
+    """The pipeline's SparseDepth of a sparse map: each sample an observation at its pixel
+    centre, with full weight (track length 8, no reprojection error)."""
+    from sfm_densify.sparse import sparse_depth_from_observations
 
     ys, xs = np.nonzero(depth_map > 0)
-    z = depth_map[ys, xs].astype(np.float64)
-    return SparseDepth(depth=depth_map.astype(np.float32), weights=(depth_map > 0).astype(np.float32),
-                       uv=np.stack([xs + 0.5, ys + 0.5], 1).astype(np.float64), z=z,
-                       point3D_ids=np.arange(len(z), dtype=np.int64))
+    n = len(ys)
+    obs = (np.stack([xs + 0.5, ys + 0.5], 1).astype(np.float64), depth_map[ys, xs].astype(np.float64),
+           np.arange(n, dtype=np.int64), np.full(n, 8, np.int64), np.zeros(n))
+    return sparse_depth_from_observations(obs, *depth_map.shape)
 
 
 def draws(frame: dict, seeds: list[int]) -> list[tuple]:

@@ -159,10 +159,17 @@ def opengl_camera_to_world(cam_from_world: np.ndarray) -> np.ndarray:
     return c2w
 
 
-def visibility(points: np.ndarray, views: list, load_depth: Callable, tol: float = 0.02) -> list[list[int]]:
-    """For each point, the indices of the views whose depth map holds it (within ``tol``
-    relative depth at its pixel); ``views`` as (K, cam_from_world, H, W)."""
-    seen: list[list[int]] = [[] for _ in range(len(points))]
+def visibility(points: np.ndarray, views: list, load_depth: Callable, tol: float = 0.02) -> tuple:
+    """Which views' depth maps hold each point (within ``tol`` relative depth at its pixel).
+
+    ``views`` as (K, cam_from_world, H, W); ``load_depth(i)`` gives view i's depth.
+
+    Returns
+    -------
+    counts : (N,) int, views per point. indices : (sum(counts),) int, the view indices,
+        point by point, each point's in increasing view order.
+    """
+    pts_of, view_of = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for idx, (K, T, h, w) in enumerate(views):
         Xc = points @ T[:, :3].T + T[:, 3]
         z = Xc[:, 2]
@@ -176,18 +183,24 @@ def visibility(points: np.ndarray, views: list, load_depth: Callable, tol: float
         cols, rows = np.floor(u[inside]).astype(int), np.floor(v[inside]).astype(int)
         dz = d[rows, cols]
         hit = np.flatnonzero(inside)[(dz > 0) & (np.abs(dz - z[inside]) <= tol * dz)]
-        for p in hit:
-            seen[p].append(idx)
-    return seen
+        pts_of.append(hit)
+        view_of.append(np.full(len(hit), idx, np.int64))
+    pts_of, view_of = np.concatenate(pts_of), np.concatenate(view_of)
+    order = np.argsort(pts_of, kind="stable")  # views were appended in increasing order
+    return np.bincount(pts_of, minlength=len(points)), view_of[order]
 
 
-def encode_vis(seen: list[list[int]]) -> bytes:
+def encode_vis(counts: np.ndarray, indices: np.ndarray) -> bytes:
     """COLMAP's ``fused.ply.vis``: uint64 point count, then per point uint32 count and the
-    uint32 image indices."""
-    parts = [np.array([len(seen)], "<u8").tobytes()]
-    for s in seen:
-        parts.append(np.array([len(s), *s], "<u4").tobytes())
-    return b"".join(parts)
+    uint32 image indices (``counts`` and ``indices`` as :func:`visibility` returns them)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    out = np.empty(len(counts) + len(indices), "<u4")
+    starts = np.arange(len(counts)) + np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    is_count = np.zeros(len(out), bool)
+    is_count[starts] = True
+    out[is_count] = counts
+    out[~is_count] = indices
+    return np.array([len(counts)], "<u8").tobytes() + out.tobytes()
 
 
 # ------------------------------------------------------------------ writers
@@ -229,14 +242,20 @@ class FormatWriter:
         self.ws, self.views, self.names = ws, views, list(names)
         self.load_depth, self.load_image = load_depth, load_image
         self.points, self.colors, self.neighbours = points, colors, neighbours
+        self._image_files: dict = {}  # name -> the first undistorted copy written
 
     def _images(self, folder: str) -> int:
         n = 0
         for name in self.names:
-            rgb = self.load_image(name)
-            if rgb is None:
-                continue
-            self.ws.write_bytes(f"{folder}/images/{name}", _image_bytes(rgb, name))
+            first = self._image_files.get(name)
+            if first is not None:  # already undistorted and encoded for another format
+                data = first.read_bytes()
+            else:
+                rgb = self.load_image(name)
+                if rgb is None:
+                    continue
+                data = _image_bytes(rgb, name)
+            self._image_files.setdefault(name, self.ws.write_bytes(f"{folder}/images/{name}", data))
             n += 1
         if n < len(self.names):
             logger.warning("%s: %d of %d undistorted images written (no image folder or unreadable images)",
@@ -286,11 +305,10 @@ class FormatWriter:
         self.ws.write_bytes("colmap/stereo/fusion.cfg", ("\n".join(self.names) + "\n").encode())
         cams = [(self.views[n].K, np.asarray(self.views[n].cam_from_world), self.views[n].height,
                  self.views[n].width) for n in order]
-        seen = visibility(self.points, cams, lambda i: self.load_depth(order[i]))
+        counts, indices = visibility(self.points, cams, lambda i: self.load_depth(order[i]))
         self.ws.write_bytes("colmap/fused.ply", export.encode_ply(self.points, colors=self.colors))
-        self.ws.write_bytes("colmap/fused.ply.vis", encode_vis(seen))
-        return {"images": len(self.names), "points": int(len(self.points)),
-                "points_seen": int(sum(1 for s in seen if s))}
+        self.ws.write_bytes("colmap/fused.ply.vis", encode_vis(counts, indices))
+        return {"images": len(self.names), "points": int(len(self.points)), "points_seen": int((counts > 0).sum())}
 
     def _check_stems(self, fmt: str) -> None:
         seen: dict[str, str] = {}

@@ -206,13 +206,11 @@ def clean_mesh(mesh, *, decimate_faces: Optional[int] = None, clean: bool = Fals
         counts["components_removed"] = int(small.sum())
         counts["triangles_after_clean"] = len(mesh.triangles)
     if decimate_faces is not None and len(mesh.triangles) > decimate_faces:
-        colors = mesh.has_vertex_colors()
         mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(decimate_faces))
         if clean:
             mesh.remove_degenerate_triangles()
             mesh.remove_unreferenced_vertices()
         counts["triangles_after_decimation"] = len(mesh.triangles)
-        del colors
     if smooth_iterations > 0 and len(mesh.triangles):
         mesh = mesh.filter_smooth_taubin(number_of_iterations=int(smooth_iterations))
     mesh = canonical_mesh(mesh)

@@ -231,6 +231,20 @@ def _select(cost, ncc, hyp, prior, prior_weight, max_cost, margin, best_cost, be
                 best_ncc[i, j] = ncc[i, j]
 
 
+def _parabola_refine(level, depth: np.ndarray, steps, window: int, params: "MultiViewParams", ncc: np.ndarray,
+                     textured: np.ndarray) -> np.ndarray:
+    """``depth`` moved to the minimum of a parabola through the costs (window ``window``)
+    of ``depth * (1 + step)`` for each of ``steps``; ``ncc`` / ``textured`` are scratch."""
+    level.set_window(window)
+    steps = np.asarray(steps, dtype=np.float64)
+    costs = np.empty((len(steps),) + depth.shape, np.float32)
+    for k, st in enumerate(steps):
+        level.evaluate(depth * np.float32(1.0 + st), params, costs[k], ncc, textured)
+    refined = np.empty(depth.shape, np.float32)
+    _parabola(costs, steps, depth, 1.0 - params.min_ncc, refined)
+    return refined
+
+
 @nb.njit(parallel=True, **_JIT)
 def _parabola(costs, steps, current, valid_cost, out):
     """Sub-step refinement: per pixel, the vertex of the parabola through the lowest of the
@@ -540,14 +554,7 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
         current = best_depth
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
-        level.set_window(params.window)
-        steps = np.asarray(params.subsample_steps, dtype=np.float64)
-        costs = np.empty((len(steps), h, w), np.float32)
-        for k, st in enumerate(steps):
-            level.evaluate(current * np.float32(1.0 + st), params, costs[k], ncc, textured)
-        refined = np.empty((h, w), np.float32)
-        _parabola(costs, steps, current, 1.0 - params.min_ncc, refined)
-        current = refined
+        current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
 
 
@@ -628,14 +635,7 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
                     best_depth, best_ncc)
         out = best_depth
         # then the same parabola through small scale changes, for precision
-        full.set_window(params.full_window)
-        steps = np.asarray(params.full_steps, dtype=np.float64)
-        costs = np.empty((len(steps), H, W), np.float32)
-        for k, st in enumerate(steps):
-            full.evaluate(out * np.float32(1.0 + st), params, costs[k], ncc_f, tex_f)
-        refined = np.empty((H, W), np.float32)
-        _parabola(costs, steps, out, 1.0 - params.min_ncc, refined)
-        out = refined
+        out = _parabola_refine(full, out, params.full_steps, params.full_window, params, ncc_f, tex_f)
         timings["full"] = time.perf_counter() - t1
     score = cv2.resize(np.where(textured_h, ncc_h, 0.0).astype(np.float32), (W, H),
                        interpolation=cv2.INTER_NEAREST)

@@ -853,8 +853,10 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
         from .preview import write_preview
 
         t0 = time.perf_counter()
+        pcd = outcome.point_cloud
         try:
-            write_preview(ws.root, image_dir)
+            write_preview(ws.root, image_dir, points=np.asarray(pcd.points),
+                          colors=np.asarray(pcd.colors) if pcd.has_colors() else None)
         except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
             logger.warning("no preview.jpg: %s", exc)
         summary["timings_s"]["preview"] = time.perf_counter() - t0

@@ -123,7 +123,8 @@ def sample_views(names: Sequence[str], count: int = 4) -> list[str]:
     return [names[i] for i in idx]
 
 
-def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4, tile_height: int = 180):
+def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4, tile_height: int = 180,
+                  points: Optional[np.ndarray] = None, colors: Optional[np.ndarray] = None):
     """Write ``OUT/preview.jpg`` from a finished run's files; returns its path (None when
     the run has no depth map).
 
@@ -136,6 +137,8 @@ def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4,
     rel_error_of : optional ``name -> (H, W)`` relative depth error (NaN where not scored),
         e.g. against ground truth; adds an error column (0-10%).
     views : rows of the sheet.
+    points, colors : the fused cloud (N, 3) and its colours in [0, 1], when the caller holds
+        it; otherwise ``fused.ply`` is read.
     """
     import open3d as o3d
 
@@ -166,10 +169,11 @@ def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4,
             row.append(error_colormap(rel_error_of(name)))
         rows.append(row)
     fused = ws / "fused.ply"
-    if fused.exists():
+    if points is None and fused.exists():
         pcd = o3d.io.read_point_cloud(str(fused))
-        pts = np.asarray(pcd.points)
-        cols = np.asarray(pcd.colors) if pcd.has_colors() else None
+        points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)
+    if points is not None:
+        pts, cols = points, colors
         renders = []
         for name in (picked[0], picked[len(picked) // 2]):
             v = view_from_record(name, cameras[name])
