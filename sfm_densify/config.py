@@ -281,6 +281,12 @@ class FusionConfig(_Section):
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
+    tile_size: int = option(
+        0, "Edge of a spatial fusion tile (a multiple of 16). Each tile fuses only the views that reach it, "
+           "so memory is bounded by the tile; tiles are cut and welded without seams, and give the same "
+           "cloud and mesh as one grid. With --no-mesh a tiled run streams the points to fused.ply instead "
+           "of holding the cloud. 0: one grid when the scene needs at most 8,000 TSDF blocks (about 640 MB), "
+           "else tiles of 256.", unit="voxels", minimum=0)
     preview: bool = option(
         True, "Write OUT/preview.jpg: a few views as image | depth | confidence, and the fused cloud "
               "rendered from two SfM cameras.", flag="--preview/--no-preview")
@@ -311,6 +317,9 @@ class FusionConfig(_Section):
             parse_formats(self.export)
         except ValueError as exc:
             raise ConfigError(f"option export (--export): {exc}") from exc
+        if self.tile_size % 16:
+            raise ConfigError(f"option tile_size (--tile-size) must be a multiple of 16 voxels (the TSDF block "
+                              f"edge), got {self.tile_size}")
         if self.min_support > self.consistency_views:
             raise ConfigError(
                 f"option min_support (--min-support) is {self.min_support} but only "
@@ -333,6 +342,10 @@ class DensifyConfig(_Section):
     fusion: FusionConfig = field(default_factory=FusionConfig)
     device: str = option("auto", "Device for TSDF fusion and ONNX models (auto: CUDA when available).",
                          choices=("auto", "cpu", "cuda"), signature=False)
+    workers: int = option(
+        0, "Worker processes for the per-view depth stage; each gets cores / workers threads (numba, OpenCV, "
+           "onnxruntime, BLAS). 0: one per core, or this process alone when fewer than 16 views need "
+           "computing. Outputs are the same for any value.", unit="processes", minimum=0, signature=False)
     preset: str = field(default="default", metadata={})
 
     # ------------------------------------------------------------ building
@@ -367,6 +380,7 @@ class DensifyConfig(_Section):
         for section in (self.depth, self.fusion):
             out.update({f.name: getattr(section, f.name) for f in fields(section)})
         out["device"] = self.device
+        out["workers"] = self.workers
         return out
 
     # ------------------------------------------------------------ models
@@ -432,6 +446,7 @@ def option_index() -> dict[str, str]:
     index = {f.name: "depth" for f in fields(DepthConfig)}
     index.update({f.name: "fusion" for f in fields(FusionConfig)})
     index["device"] = "top"
+    index["workers"] = "top"
     return index
 
 

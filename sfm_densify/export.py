@@ -149,13 +149,16 @@ def encode_depth_png(depth: np.ndarray, depth_unit: float) -> bytes:
     return encode_png(q.astype(np.uint16))
 
 
-def write_depth(npy: Path, png: Path, depth: np.ndarray, depth_unit: float) -> None:
+def write_depth(npy: Path, png: Path, depth: np.ndarray, depth_unit: float,
+                png_bytes: Optional[bytes] = None) -> None:
     """Write a view's depth as 16-bit PNG (value * depth_unit = depth), then as .npy (float32).
 
-    The .npy is written last: with its record in ``views.jsonl`` it marks the view finished.
+    ``png_bytes``: the PNG, when a worker has already encoded it with
+    :func:`encode_depth_png`. The .npy is written last: with its record in
+    ``views.jsonl`` it marks the view finished.
     """
     depth = np.ascontiguousarray(depth, dtype=np.float32)
-    write_bytes(png, encode_depth_png(depth, depth_unit))
+    write_bytes(png, png_bytes if png_bytes is not None else encode_depth_png(depth, depth_unit))
     buf = io.BytesIO()
     np.save(buf, depth)
     write_bytes(npy, buf.getvalue())
@@ -216,6 +219,69 @@ def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
         body += faces.tobytes()
     header.append("end_header")
     return ("\n".join(header) + "\n").encode("ascii") + body
+
+
+class PlyPointWriter:
+    """A binary PLY point cloud written in pieces (points, normals, colours), for clouds
+    that are not held in memory: the records go to a temporary file beside ``path``, and
+    :meth:`finish` writes the header and the records to a second temporary file, ready
+    to be renamed into place (the layout is :func:`encode_ply`'s).
+
+    Parameters
+    ----------
+    path : the final file (it is not touched here).
+    double : coordinates as float64 (georeferenced scenes) instead of float32.
+    """
+
+    def __init__(self, path: Path | str, double: bool = False):
+        self.path, self.double, self.count = Path(path), double, 0
+        fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{self.path.stem}.", suffix=".records", dir=self.path.parent)
+        self._records_path = Path(tmp)
+        self._fh = os.fdopen(fd, "wb")
+        self._dtype = None
+
+    def append(self, points: np.ndarray, normals: Optional[np.ndarray], colors: Optional[np.ndarray]) -> None:
+        """Add (N, 3) points with their (N, 3) normals and (N, 3) colours in [0, 1] (or None)."""
+        f = "<f8" if self.double else "<f4"
+        if self._dtype is None:
+            fields = [("x", f), ("y", f), ("z", f)]
+            if normals is not None:
+                fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+            if colors is not None:
+                fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+            self._dtype = np.dtype(fields)
+        rec = np.zeros(len(points), dtype=self._dtype)
+        rec["x"], rec["y"], rec["z"] = (np.asarray(points, np.float64).reshape(-1, 3).T)
+        if "nx" in self._dtype.names and normals is not None and len(normals) == len(points):
+            rec["nx"], rec["ny"], rec["nz"] = np.asarray(normals, np.float64).reshape(-1, 3).T
+        if "red" in self._dtype.names and colors is not None and len(colors) == len(points):
+            c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
+            rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+        self._fh.write(rec.tobytes())
+        self.count += len(points)
+
+    def finish(self) -> Path:
+        """The complete PLY as a temporary file beside ``path`` (flushed); the records file is removed."""
+        self._fh.close()
+        dtype = self._dtype or np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+        ply_type = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
+        header = ["ply", "format binary_little_endian 1.0", f"element vertex {self.count}"]
+        header += [f"property {ply_type[t]} {n}" for n, t in dtype.descr]
+        header.append("end_header")
+        try:
+            out = stage_bytes(self.path, ("\n".join(header) + "\n").encode("ascii"))
+            with open(out, "ab") as dst, open(self._records_path, "rb") as src:
+                shutil.copyfileobj(src, dst, 1 << 22)
+                dst.flush()
+                os.fsync(dst.fileno())
+        finally:
+            self._records_path.unlink(missing_ok=True)
+        return out
+
+    def discard(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+        self._records_path.unlink(missing_ok=True)
 
 
 def point_cloud_ply(pcd) -> bytes:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -235,25 +236,57 @@ class TSDFFusion:
     device : "cpu", "cuda" or "auto" (CUDA when Open3D has it).
     """
 
-    def __init__(self, params: FusionParams, device: str = "auto"):
+    def __init__(self, params: FusionParams, device: str = "auto", block_count: int = 20000):
         import open3d as o3d
         import open3d.core as o3c
 
         self.params = params
         self.device = _device(device)
+        # Open3D allocates every block up front (80 KiB each at 16^3 voxels), and a grid
+        # that fills up rehashes slowly: callers that know the block count pass it
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
             attr_channels=((1), (1), (3)),
             voxel_size=params.voxel_size,
             block_resolution=params.block_resolution,
-            block_count=20000,
+            block_count=int(block_count),
             device=self.device,
         )
         self.n_integrated = 0
 
+    def _frame(self, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        Ko = np.asarray(K, dtype=np.float64).copy()
+        Ko[0, 2] -= 0.5
+        Ko[1, 2] -= 0.5
+        ext = np.eye(4)
+        ext[:3, :] = cam_from_world
+        return (o3d.t.geometry.Image(o3c.Tensor(depth).to(self.device)), o3c.Tensor(Ko, o3c.float64),
+                o3c.Tensor(ext, o3c.float64))
+
+    def block_coordinates(self, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+        """(N, 3) int32 coordinates of the TSDF blocks a depth map touches (within the
+        truncation band); empty when it touches none. Nothing is allocated."""
+        depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
+        if not np.any((depth > 0) & (depth < self.params.depth_max)):
+            return np.zeros((0, 3), np.int32)
+        d_img, intr, extr = self._frame(depth, K, cam_from_world)
+        p = self.params
+        try:
+            blocks = self.grid.compute_unique_block_coordinates(d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        except RuntimeError as exc:
+            # Open3D samples the depth sparsely when it looks for blocks: a map with only a
+            # few scattered pixels can touch none, and Open3D aborts the frame
+            if "No block is touched" not in str(exc):
+                raise
+            return np.zeros((0, 3), np.int32)
+        return blocks.cpu().numpy().astype(np.int32).reshape(-1, 3)
+
     def integrate(self, depth: np.ndarray, color: Optional[np.ndarray], K: np.ndarray,
-                  cam_from_world: np.ndarray) -> None:
+                  cam_from_world: np.ndarray, blocks: Optional[np.ndarray] = None) -> None:
         """Fuse one view.
 
         Parameters
@@ -262,40 +295,29 @@ class TSDFFusion:
         color : (H, W, 3) uint8 RGB or None.
         K : (3, 3) pinhole intrinsics, COLMAP pixel convention.
         cam_from_world : (3, 4) world-to-camera pose, scene units.
+        blocks : (N, 3) int32 block coordinates to update (a subset of what
+            :meth:`block_coordinates` gives, for a spatial tile); None: all it touches.
         """
         import open3d as o3d
         import open3d.core as o3c
 
         depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
-        if not np.any((depth > 0) & (depth < self.params.depth_max)):
-            logger.info("a view has no depth within depth_max: nothing to integrate")
+        if blocks is None:
+            blocks = self.block_coordinates(depth, K, cam_from_world)
+            if not len(blocks):
+                logger.info("a depth map with %d pixels touched no TSDF block: nothing to integrate",
+                            int(np.count_nonzero(depth)))
+        if not len(blocks):
             return  # Open3D aborts on a frame that touches no block
-        Ko = np.asarray(K, dtype=np.float64).copy()
-        Ko[0, 2] -= 0.5
-        Ko[1, 2] -= 0.5
-        intr = o3c.Tensor(Ko, o3c.float64)
-        ext = np.eye(4)
-        ext[:3, :] = cam_from_world
-        extr = o3c.Tensor(ext, o3c.float64)
-        d_img = o3d.t.geometry.Image(o3c.Tensor(depth).to(self.device))
+        d_img, intr, extr = self._frame(depth, K, cam_from_world)
+        coords = o3c.Tensor(np.ascontiguousarray(blocks, dtype=np.int32)).to(self.device)
         p = self.params
-        try:
-            blocks = self.grid.compute_unique_block_coordinates(
-                d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
-        except RuntimeError as exc:
-            # Open3D samples the depth sparsely when it looks for blocks: a map with only a
-            # few scattered pixels can touch none, and Open3D aborts the frame
-            if "No block is touched" not in str(exc):
-                raise
-            logger.info("a depth map with %d pixels touched no TSDF block: nothing to integrate",
-                        int(np.count_nonzero(depth)))
-            return
         if color is None:
-            self.grid.integrate(blocks, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+            self.grid.integrate(coords, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
         else:
             c = np.ascontiguousarray(color, dtype=np.float32) / 255.0
             c_img = o3d.t.geometry.Image(o3c.Tensor(c).to(self.device))
-            self.grid.integrate(blocks, d_img, c_img, intr, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+            self.grid.integrate(coords, d_img, c_img, intr, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
         self.n_integrated += 1
 
     def mesh(self, weight_threshold: Optional[float] = None):
@@ -318,15 +340,19 @@ class TSDFFusion:
         vertices: ``VoxelBlockGrid.extract_point_cloud`` returns no point on the CPU
         in Open3D 0.20 (seen here), and the vertices are the same crossings.
         """
-        import open3d as o3d
+        return point_cloud_of(self.mesh(weight_threshold) if mesh is None else mesh)
 
-        mesh = self.mesh(weight_threshold) if mesh is None else mesh
-        pcd = o3d.geometry.PointCloud(mesh.vertices)
-        if mesh.has_vertex_colors():
-            pcd.colors = mesh.vertex_colors
-        if mesh.has_vertex_normals():
-            pcd.normals = mesh.vertex_normals
-        return pcd
+
+def point_cloud_of(mesh):
+    """The vertices of a legacy mesh as a legacy point cloud, with colours and normals."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(mesh.vertices)
+    if mesh.has_vertex_colors():
+        pcd.colors = mesh.vertex_colors
+    if mesh.has_vertex_normals():
+        pcd.normals = mesh.vertex_normals
+    return pcd
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
@@ -570,13 +596,129 @@ def confidence_png(confidence: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FusionOutcome:
-    """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud``, per-view
-    ``view_stats`` (shares of kept, supported and unchecked pixels) and ``timings_s``."""
+    """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud`` (both
+    None when the points went to ``points_sink``), per-view ``view_stats`` (shares of kept,
+    supported and unchecked pixels), ``timings_s``, the number of ``tiles`` and the
+    number of ``fused_points``."""
 
     mesh: object
     point_cloud: object
     view_stats: dict
     timings_s: dict
+    tiles: int = 1
+    fused_points: int = 0
+
+
+#: the capacity of a grid, over the blocks it will hold: Open3D's hash map slows down
+#: several-fold when it runs full (measured: 90 ms per view at 1.0, 21 ms at 1.5)
+BLOCK_SLACK = 1.5
+#: tiles overlap by this many blocks, so that marching cubes at a tile's core border sees
+#: the same voxels as in one grid
+TILE_MARGIN_BLOCKS = 1
+_KEY_BIAS = 1 << 20
+
+
+def _block_keys(blocks: np.ndarray) -> np.ndarray:
+    """(N,) int64 key of each (N, 3) block coordinate (|coordinate| < 2^20)."""
+    b = blocks.astype(np.int64) + _KEY_BIAS
+    return (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+
+
+def _key_blocks(keys: np.ndarray) -> np.ndarray:
+    mask = (1 << 21) - 1
+    return (np.stack([keys >> 42, (keys >> 21) & mask, keys & mask], 1) - _KEY_BIAS).astype(np.int32)
+
+
+def tiles_of_blocks(blocks: np.ndarray, tile_blocks: int, margin: int = TILE_MARGIN_BLOCKS) -> np.ndarray:
+    """(N, 3) block coordinates -> (T, 3) int64 unique indices of the tiles whose core
+    (``tile_blocks`` blocks per edge) grown by ``margin`` blocks holds any of them."""
+    if not len(blocks):
+        return np.zeros((0, 3), np.int64)
+    b = blocks.astype(np.int64)
+    lo, hi = (b - margin) // tile_blocks, (b + margin) // tile_blocks
+    out = []
+    for dx in range(int((hi - lo)[:, 0].max()) + 1):
+        for dy in range(int((hi - lo)[:, 1].max()) + 1):
+            for dz in range(int((hi - lo)[:, 2].max()) + 1):
+                t = lo + [dx, dy, dz]
+                ok = np.all(t <= hi, axis=1)
+                out.append(t[ok])
+    return np.unique(np.concatenate(out), axis=0)
+
+
+def _in_tile(blocks: np.ndarray, tile: np.ndarray, tile_blocks: int, margin: int) -> np.ndarray:
+    lo = tile * tile_blocks - margin
+    hi = (tile + 1) * tile_blocks + margin
+    return np.all((blocks >= lo) & (blocks < hi), axis=1)
+
+
+class _Scratch:
+    """The checked depth maps between the two fusion passes: in memory, or as .npy files in
+    a folder (for scenes whose maps do not fit)."""
+
+    def __init__(self, folder: Optional[Path]):
+        self.folder, self.items = (Path(folder) if folder is not None else None), {}
+        if self.folder is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+
+    def put(self, key: str, array: Optional[np.ndarray]) -> None:
+        if array is None:
+            return
+        if self.folder is None:
+            self.items[key] = array
+        else:
+            np.save(self.folder / f"{key}.npy", array)
+
+    def has(self, key: str) -> bool:
+        return key in self.items if self.folder is None else (self.folder / f"{key}.npy").exists()
+
+    def get(self, key: str) -> np.ndarray:
+        return self.items[key] if self.folder is None else np.load(self.folder / f"{key}.npy")
+
+    def close(self) -> None:
+        self.items.clear()
+        if self.folder is not None:
+            import shutil
+
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v = np.asarray(mesh.vertices)
+    c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
+    return v, c, np.asarray(mesh.triangles).reshape(-1, 3)
+
+
+def _crop_to_core(mesh, lo: np.ndarray, hi: np.ndarray):
+    """The triangles whose centroid lies in [lo, hi) (world frame), with their vertices."""
+    v, c, t = _mesh_arrays(mesh)
+    centroid = v[t].mean(axis=1) if len(t) else np.zeros((0, 3))
+    keep = np.all((centroid >= lo) & (centroid < hi), axis=1)
+    t = t[keep]
+    used = np.unique(t)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], c[used], remap[t]
+
+
+def _welded_mesh(parts: list):
+    """One mesh from tile parts, vertices at identical positions (and colours) merged."""
+    import open3d as o3d
+
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return o3d.geometry.TriangleMesh()
+    v = np.concatenate([p[0] for p in parts])
+    c = np.concatenate([p[1] for p in parts])
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    t = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
+    keys = np.concatenate([v, c], axis=1)
+    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[first]),
+                                     o3d.utility.Vector3iVector(inverse.reshape(-1)[t].astype(np.int32)))
+    if c.shape[1]:
+        mesh.vertex_colors = o3d.utility.Vector3dVector(c[first])
+    return canonical_mesh(mesh)
 
 
 def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Callable[[str], np.ndarray],
@@ -584,8 +726,15 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                angle_centers: Optional[dict[str, np.ndarray]] = None,
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
-               progress: bool = True) -> FusionOutcome:
+               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 8000,
+               scratch_dir: Optional[Path] = None,
+               points_sink: Optional[Callable[[np.ndarray, np.ndarray, np.ndarray], None]] = None
+               ) -> FusionOutcome:
     """Geometric checks, confidence and TSDF fusion of a set of depth maps, in view order.
+
+    Two passes: the first checks every view against its neighbours and records the TSDF
+    blocks its kept depth touches; the second integrates the views into one grid sized
+    to exactly those blocks, or, for a large scene, tile by tile.
 
     Parameters
     ----------
@@ -600,6 +749,16 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     angle_centers : name -> (N, 3) centres of its covisible views (triangulation angle).
     write_confidence : called with each view's (H, W) confidence in [0, 1].
     device : "cpu", "cuda" or "auto" for the TSDF.
+    tile_voxels : edge of a spatial tile, voxels (a multiple of the block resolution);
+        0: one grid when the scene touches at most ``max_blocks`` blocks, else tiles of
+        256 voxels. Each tile integrates only the views that reach it and only its own
+        blocks (plus a margin of one block), so memory is bounded by the tile; the tile
+        meshes are cut at the tile borders and welded, and equal the one-grid mesh.
+    max_blocks : the block budget of one grid (80 KiB per block of 16^3 voxels).
+    scratch_dir : folder for the checked depth maps between the passes (None: memory).
+    points_sink : with tiles, ``sink(points, normals, colors)`` receives each tile's
+        points (vertices inside its core) instead of building the cloud and mesh in
+        memory; the outcome's mesh and point_cloud are then None.
 
     Returns
     -------
@@ -613,30 +772,95 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     t0 = time.perf_counter()
     t_check = 0.0
     stats = {}
-    tsdf = TSDFFusion(params, device=device)
-    for view in tqdm(views, desc="fusion", unit="view", disable=not progress):
-        depth = cache.get(view.name)
-        t1 = time.perf_counter()
-        nb = [(cache.get(n), by_name[n].K, by_name[n].cam_from_world)
-              for n in neighbours.get(view.name, []) if n in by_name]
-        checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
-                             score=load_score(view.name) if load_score else None,
-                             angle_centers=(angle_centers or {}).get(view.name))
-        if write_confidence is not None:
-            write_confidence(view.name, checked.confidence)
-        twice = checked.twice
-        stats[view.name] = checked.stats
-        t_check += time.perf_counter() - t1
-        color = load_color(view.name)
-        tsdf.integrate(checked.depth, color, view.K, view.cam_from_world)
-        if twice is not None:
-            tsdf.integrate(twice, color, view.K, view.cam_from_world)
-    t_integrate = time.perf_counter() - t0 - t_check
-    t0 = time.perf_counter()
-    mesh = tsdf.mesh()
-    pcd = tsdf.point_cloud(mesh=mesh)
-    return FusionOutcome(mesh=mesh, point_cloud=pcd, view_stats=stats,
-                         timings_s={"checks": t_check, "integrate": t_integrate, "extract": time.perf_counter() - t0})
+    scratch = _Scratch(scratch_dir)
+    probe = TSDFFusion(params, device=device, block_count=1)
+    view_blocks: list[tuple[np.ndarray, Optional[np.ndarray]]] = []
+    try:
+        for i, view in enumerate(tqdm(views, desc="fusion checks", unit="view", disable=not progress)):
+            depth = cache.get(view.name)
+            t1 = time.perf_counter()
+            nb = [(cache.get(n), by_name[n].K, by_name[n].cam_from_world)
+                  for n in neighbours.get(view.name, []) if n in by_name]
+            checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
+                                 score=load_score(view.name) if load_score else None,
+                                 angle_centers=(angle_centers or {}).get(view.name))
+            if write_confidence is not None:
+                write_confidence(view.name, checked.confidence)
+            stats[view.name] = checked.stats
+            t_check += time.perf_counter() - t1
+            scratch.put(f"{i}", checked.depth)
+            scratch.put(f"{i}.twice", checked.twice)
+            scratch.put(f"{i}.color", load_color(view.name))
+            view_blocks.append((probe.block_coordinates(checked.depth, view.K, view.cam_from_world),
+                                None if checked.twice is None else
+                                probe.block_coordinates(checked.twice, view.K, view.cam_from_world)))
+        t_pass1 = time.perf_counter() - t0
+        all_keys = np.unique(np.concatenate([_block_keys(b) for pair in view_blocks for b in pair
+                                             if b is not None] or [np.zeros(0, np.int64)]))
+        res = params.block_resolution
+        tiled = tile_voxels > 0 or len(all_keys) > max_blocks
+        tile_blocks = max(1, (tile_voxels or 256) // res) if tiled else 0
+        members: dict[tuple, list[int]] = {}
+        if tiled:
+            tiles = tiles_of_blocks(_key_blocks(all_keys), tile_blocks)
+            for i, pair in enumerate(view_blocks):
+                for t in tiles_of_blocks(np.concatenate([b for b in pair if b is not None]), tile_blocks):
+                    members.setdefault(tuple(t.tolist()), []).append(i)
+        else:
+            tiles = np.zeros((1, 3), np.int64)
+            members[(0, 0, 0)] = list(range(len(views)))
+        logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
+        t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
+        block_side = res * params.voxel_size
+        for tile in tqdm(tiles, desc="fusion", unit="tile", disable=not progress or len(tiles) == 1):
+            t1 = time.perf_counter()
+            if tiled:
+                n_blocks = int(_in_tile(_key_blocks(all_keys), tile, tile_blocks, TILE_MARGIN_BLOCKS).sum())
+            else:
+                n_blocks = len(all_keys)
+            tsdf = TSDFFusion(params, device=device, block_count=int(BLOCK_SLACK * n_blocks) + 64)
+            for i in members.get(tuple(tile.tolist()), []):
+                view = views[i]
+                color = scratch.get(f"{i}.color") if scratch.has(f"{i}.color") else None
+                for suffix, blocks in zip(("", ".twice"), view_blocks[i]):
+                    if blocks is None:
+                        continue
+                    if tiled:
+                        blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
+                    if len(blocks):
+                        tsdf.integrate(scratch.get(f"{i}{suffix}"), color, view.K, view.cam_from_world, blocks)
+            t2 = time.perf_counter()
+            t_integrate += t2 - t1
+            mesh = tsdf.mesh()
+            del tsdf
+            if not tiled:
+                parts = mesh
+            else:
+                lo, hi = tile * tile_blocks * block_side, (tile + 1) * tile_blocks * block_side
+                if points_sink is not None:
+                    v, c, _ = _mesh_arrays(mesh)
+                    own = np.all((v >= lo) & (v < hi), axis=1)
+                    normals = np.asarray(mesh.vertex_normals)[own]
+                    points_sink(v[own], normals, c[own] if c.shape[1] else None)
+                    n_points += int(own.sum())
+                else:
+                    parts.append(_crop_to_core(mesh, lo, hi))
+            t_extract += time.perf_counter() - t2
+        t2 = time.perf_counter()
+        if points_sink is not None and tiled:
+            mesh = pcd = None
+        else:
+            mesh = parts if not tiled else _welded_mesh(parts)
+            if tiled:
+                mesh.compute_vertex_normals()
+            pcd = point_cloud_of(mesh)
+            n_points = len(pcd.points)
+        t_extract += time.perf_counter() - t2
+    finally:
+        scratch.close()
+    return FusionOutcome(mesh=mesh, point_cloud=pcd, view_stats=stats, tiles=len(tiles), fused_points=n_points,
+                         timings_s={"checks": t_check, "blocks": t_pass1 - t_check, "integrate": t_integrate,
+                                    "extract": t_extract})
 
 
 class _LRU:

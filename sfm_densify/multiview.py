@@ -142,8 +142,8 @@ def to_grey(rgb: np.ndarray) -> np.ndarray:
 
 
 def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optional[list[int]] = None,
-                   min_angle_deg: float = 2.0, max_angle_deg: float = 45.0, min_shared: int = 10
-                   ) -> dict[int, list[int]]:
+                   min_angle_deg: float = 2.0, max_angle_deg: float = 45.0, min_shared: int = 10,
+                   tracks=None) -> dict[int, list[int]]:
     """The ``k`` best source views of each view, from the SfM model.
 
     A pair's score is its number of shared points times an angle weight: the median
@@ -157,37 +157,46 @@ def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optiona
     image_ids : the views that need sources.
     k : sources per view.
     candidates : the images that may serve as sources (default: every registered one).
+    tracks : the model's :class:`~sfm_densify.scene.TrackTable`, when the caller has one.
 
     Returns
     -------
     image id -> up to ``k`` source image ids, best first (ties by id).
     """
     from .geometry import camera_center
+    from .scene import TrackTable
 
     cand = set(candidates) if candidates is not None else {i for i, im in rec.images.items() if im.has_pose}
     wanted = set(image_ids)
-    centers = {i: camera_center(np.asarray(rec.images[i].cam_from_world().matrix())) for i in cand | wanted}
-    pairs: dict[tuple[int, int], list] = {}
-    for p in rec.points3D.values():
-        ids = sorted({el.image_id for el in p.track.elements} & (cand | wanted))
-        if len(ids) < 2:
-            continue
-        X = np.asarray(p.xyz, dtype=np.float64)
-        for a in ids:
-            if a not in wanted:
-                continue
-            for b in ids:
-                if b != a and b in cand:
-                    pairs.setdefault((a, b), []).append(X)
     out: dict[int, list[int]] = {i: [] for i in image_ids}
+    everyone = sorted(cand | wanted)
+    if not wanted or not everyone:
+        return out
+    tracks = (tracks or TrackTable.from_reconstruction(rec)).restricted(everyone).unique()
+    a, b, pt = tracks.pairs()
+    keep = np.isin(a, np.fromiter(wanted, np.int64)) & np.isin(b, np.fromiter(cand, np.int64))
+    a, b, pt = a[keep], b[keep], pt[keep]
+    rows = np.full(max(everyone) + 1, -1, np.int64)
+    rows[everyone] = np.arange(len(everyone))
+    centers = np.array([camera_center(np.asarray(rec.images[i].cam_from_world().matrix())) for i in everyone])
+    P = tracks.xyz[pt]
+    va, vb = centers[rows[a]] - P, centers[rows[b]] - P
+    cosang = np.sum(va * vb, 1) / np.maximum(np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1), 1e-12)
+    angle = np.arccos(np.clip(cosang, -1, 1))
+    # per pair: the count of shared points and the median angle (np.median's convention)
+    key = rows[a] * len(everyone) + rows[b]
+    order = np.lexsort((angle, key))
+    key, angle = key[order], angle[order]
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    count = np.diff(np.r_[first, len(key)])
+    median = 0.5 * (angle[first + (count - 1) // 2] + angle[first + count // 2])
+    pair_a = np.asarray(everyone)[key[first] // len(everyone)]
+    pair_b = np.asarray(everyone)[key[first] % len(everyone)]
     scored: dict[int, list] = {i: [] for i in image_ids}
-    for (a, b), pts in pairs.items():
-        if len(pts) < min_shared:
+    for ia, ib, n, m in zip(pair_a.tolist(), pair_b.tolist(), count.tolist(), median.tolist()):
+        if n < min_shared:
             continue
-        P = np.asarray(pts)
-        va, vb = centers[a] - P, centers[b] - P
-        cosang = np.sum(va * vb, 1) / np.maximum(np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1), 1e-12)
-        ang = np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1))))
+        ang = float(np.degrees(m))
         if ang < min_angle_deg:
             w = max(0.0, (ang - 0.5 * min_angle_deg) / (0.5 * min_angle_deg))
         elif ang > max_angle_deg:
@@ -195,9 +204,9 @@ def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optiona
         else:
             w = 1.0
         if w > 0:
-            scored[a].append((-(len(pts) * w), b))
-    for a in image_ids:
-        out[a] = [b for _, b in sorted(scored[a])[:k]]
+            scored[ia].append((-(n * w), ib))
+    for ia in image_ids:
+        out[ia] = [ib for _, ib in sorted(scored[ia])[:k]]
     return out
 
 

@@ -24,8 +24,10 @@ them (resume); ``overwrite=True`` starts afresh.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +37,7 @@ import numpy as np
 import pycolmap
 
 from . import export
+from .export import PlyPointWriter
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, SfmDensifyError, StageOutputError
@@ -44,9 +47,10 @@ from .geometry import sample_at
 from .metrics import depth_metrics
 from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
 from .formats import FormatWriter, parse_formats
+from .parallel import JobFailed, run_ordered, thread_plan
 from .refine import PassThroughRefiner, Refiner
 from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, depth_totals, record_line
-from .scene import (View, covisibility, find_model_dir, iter_views, load_view_image, load_view_mask, mask_path,
+from .scene import (TrackTable, View, covisibility, find_model_dir, iter_views, load_view_image, load_view_mask, mask_path,
                     read_reconstruction,
                     scene_depth_statistics, view_from_record)
 from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_from_observations
@@ -483,9 +487,11 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     dcfg = cfg.depth
     scale = dcfg.scale_factor
     t_start = time.perf_counter()
-    stats = scene_depth_statistics(rec)
+    tracks = TrackTable.from_reconstruction(rec)
+    stats = scene_depth_statistics(rec, tracks)
     previous = ws.prepare(cfg.depth_signature(), {**rec_input, "image_dir": str(image_dir.resolve())}, overwrite)
-    prior, refiner = make_prior(cfg), make_refiner(cfg)
+    # built here, before any view: a model file that cannot be used fails the run now
+    stages = (make_prior(cfg), make_refiner(cfg))
     held = heldout_point_ids(rec.points3D.keys(), dcfg.holdout_fraction, dcfg.holdout_seed)
     # one PNG quantum for the whole run, from a robust maximum of the SfM depths, so that
     # an outlier point cannot zero every PNG and resumed views agree
@@ -497,7 +503,7 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     if listed is not None:
         entries = [e for e in all_entries if e[1] in listed]
     entries = entries if dcfg.max_views is None else entries[: dcfg.max_views]
-    mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg) if dcfg.multiview else None
+    mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg, tracks) if dcfg.multiview else None
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
     usable: list[View] = []
@@ -508,85 +514,74 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         if record.status == SKIPPED:
             logger.warning("skipping %s: %s", record.name, record.reason)
 
-    bar = tqdm(entries, desc="depth", unit="view", disable=not progress)
-    for view, name, reason in bar:
-        bar.set_postfix_str(name[-30:])
-        if view is None:
-            finish(ViewRecord(name=name, status=SKIPPED, reason=reason))
-            continue
-        t0 = time.perf_counter()
-        obs = observations(rec, view, exclude=held)
-        mask_file = mask_path(dcfg.mask_dir, view.name) if dcfg.mask_dir is not None else None
-        fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
-        if mv is not None:
-            fingerprint["sources"] = mv.fingerprint(view)
-        t_obs = time.perf_counter() - t0
-        npy, png = ws.depth_paths(name)
-        old = previous.get(name)
-        if old is not None and old.status == DONE and npy.exists():
-            changed = _changed(old.fingerprint, fingerprint)
-            problem = None if changed else _depth_file_problem(npy, view)
-            if not changed and problem is None:
-                if not png.exists():
-                    ws.write_bytes(png, export.encode_depth_png(np.load(npy), depth_unit))
-                records[name] = old
-                resumed.add(name)
-                usable.append(view)
+    def items():
+        """(is_job, payload) per view, in view order: a _ViewJob to compute, or a finished
+        record (skipped, or resumed from the previous run)."""
+        for view, name, reason in entries:
+            if view is None:
+                yield False, ViewRecord(name=name, status=SKIPPED, reason=reason)
                 continue
-            logger.warning("recomputing %s: %s", name,
-                           problem or f"its {', '.join(changed)} changed since the previous run")
-        t0 = time.perf_counter()
-        try:
-            image = load_view_image(view, image_dir)
-        except SceneError as exc:
-            finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id,
-                              fingerprint=fingerprint))
-            continue
-        mask = None
-        if mask_file is not None:
-            try:
-                mask = load_view_mask(view, dcfg.mask_dir)
-            except SceneError as exc:
-                finish(ViewRecord(name=name, status=SKIPPED, reason=str(exc), image_id=view.image_id,
-                                  fingerprint=fingerprint))
-                continue
-        t_load = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if mask is not None:
-            obs = _observations_in_mask(obs, mask)
-        sparse = sparse_depth_from_observations(obs, view.height, view.width)
-        t_sparse = time.perf_counter() - t0 + t_obs
-        if sparse.count < dcfg.min_points:
-            finish(ViewRecord(
-                name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
-                reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}",
-                fingerprint=fingerprint))
-            continue
-        try:
-            vd = densify_view(image, sparse, view.K, prior=prior, refiner=refiner,
-                              alignment=dcfg.alignment, lam=dcfg.lam)
-        except StageOutputError as exc:
-            finish(ViewRecord(name=name, status=SKIPPED, image_id=view.image_id, sparse_points=sparse.count,
-                              reason=f"{exc} (view {name})", fingerprint=fingerprint))
-            continue
-        timings = {"load": t_load, "sparse": t_sparse, **vd.timings}
-        depth_sfm, mv_info = vd.depth, None
-        if mv is not None:
             t0 = time.perf_counter()
-            depth_sfm, score, mv_info = mv.refine(view, image, vd.depth, sparse.depth, cfg)
-            ws.write_bytes(ws.photometric_path(name), export.encode_png(np.round(score * 255).astype(np.uint8)))
-            timings["multiview"] = time.perf_counter() - t0
-        if mask is not None:
-            depth_sfm = np.where(mask, depth_sfm, 0).astype(np.float32)
-        depth = depth_sfm * np.float32(scale)
+            obs = observations(rec, view, exclude=held)
+            mask_file = mask_path(dcfg.mask_dir, view.name) if dcfg.mask_dir is not None else None
+            fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
+            if mv is not None:
+                fingerprint["sources"] = mv.fingerprint(view)
+            t_obs = time.perf_counter() - t0
+            npy, png = ws.depth_paths(name)
+            old = previous.get(name)
+            if old is not None and old.status == DONE and npy.exists():
+                changed = _changed(old.fingerprint, fingerprint)
+                problem = None if changed else _depth_file_problem(npy, view)
+                if not changed and problem is None:
+                    if not png.exists():
+                        ws.write_bytes(png, export.encode_depth_png(np.load(npy), depth_unit))
+                    yield False, (old, view)
+                    continue
+                logger.warning("recomputing %s: %s", name,
+                               problem or f"its {', '.join(changed)} changed since the previous run")
+            yield True, _ViewJob(view=view, name=name, obs=obs, fingerprint=fingerprint, mask_file=mask_file,
+                                 sources=mv.sources.get(view.image_id, []) if mv is not None else [],
+                                 t_obs=t_obs)
+
+    jobs = items()
+    workers, threads = thread_plan(cfg.workers, len(entries))
+    if workers > 1 and not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str)):
+        logger.info("prior or refiner given as an object: the views run in this process (workers=1)")
+        workers = 1
+    setup = functools.partial(_DepthContext, cfg, image_dir, mv.views if mv is not None else {}, depth_unit, scale,
+                              stages if workers == 1 else None)
+    bar = tqdm(total=len(entries), desc="depth", unit="view", disable=not progress)
+    for payload, out in run_ordered(_compute_view, jobs, setup=setup, workers=workers, threads=threads):
+        bar.update(1)
+        if not isinstance(payload, _ViewJob):
+            if isinstance(payload, ViewRecord):
+                finish(payload)
+            else:
+                old, view = payload
+                records[old.name] = old
+                resumed.add(old.name)
+                usable.append(view)
+            continue
+        job, view, name = payload, payload.view, payload.name
+        bar.set_postfix_str(name[-30:])
+        if isinstance(out, JobFailed):
+            out = _ViewOutcome(status=SKIPPED, reason=f"computing it failed twice: {out.reason}")
+        if out.status == SKIPPED:
+            finish(ViewRecord(name=name, status=SKIPPED, reason=out.reason, image_id=view.image_id,
+                              sparse_points=out.sparse_points, fingerprint=job.fingerprint))
+            continue
+        timings = out.timings
+        if out.score_png is not None:
+            ws.write_bytes(ws.photometric_path(name), out.score_png)
         t0 = time.perf_counter()
-        ws.write_depth(name, depth, depth_unit)
-        timings["write"] = time.perf_counter() - t0
+        ws.write_depth(name, out.depth, depth_unit, out.depth_png)
+        timings["write"] = timings.pop("encode", 0.0) + time.perf_counter() - t0
         finish(ViewRecord(
             name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
-            sparse_points=sparse.count, collisions=sparse.n_collisions, coverage=float((depth > 0).mean()),
-            timings_s=timings, heldout=_heldout_score(rec, view, depth, held, scale) if held else None,
-            fingerprint=fingerprint, multiview=mv_info))
+            sparse_points=out.sparse_points, collisions=out.collisions, coverage=float((out.depth > 0).mean()),
+            timings_s=timings, heldout=_heldout_score(rec, view, out.depth, held, scale) if held else None,
+            fingerprint=job.fingerprint, multiview=out.mv_info))
         usable.append(view)
     bar.close()
 
@@ -595,7 +590,7 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         ws.write_sparse_model(usable, scale)
     ids = {v.image_id: v.name for v in usable}
     neighbours = covisibility(rec, [v.image_id for v in usable], min_shared=MIN_SHARED_POINTS,
-                              max_neighbours=STORED_NEIGHBOURS)
+                              max_neighbours=STORED_NEIGHBOURS, tracks=tracks)
     ws.write_json(SCENE_STATS_FILE, {
         "units": dcfg.units, "scale": scale, "sfm_depth_statistics": stats,
         "sfm_depth_statistics_units": "SfM units",
@@ -609,18 +604,95 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     return DepthStageResult(out_dir=ws.root, views=records, totals=totals, resumed=resumed)
 
 
-class _MultiViewSources:
-    """Source selection and a small cache of source images for the multi-view stage."""
+@dataclass
+class _ViewJob:
+    """What a worker needs to compute one view (picklable)."""
 
-    def __init__(self, rec, all_entries, entries, image_dir: Path, dcfg):
+    view: View
+    name: str
+    obs: tuple
+    fingerprint: dict
+    mask_file: Optional[Path]
+    sources: list
+    t_obs: float = 0.0
+
+
+@dataclass
+class _ViewOutcome:
+    """One view's result as a worker returns it: the depth (output units, masked) with its
+    PNG encoded, or a skip with its reason."""
+
+    status: str
+    reason: Optional[str] = None
+    sparse_points: Optional[int] = None
+    collisions: Optional[int] = None
+    depth: Optional[np.ndarray] = None
+    depth_png: Optional[bytes] = None
+    score_png: Optional[bytes] = None
+    mv_info: Optional[dict] = None
+    timings: dict = field(default_factory=dict)
+
+
+class _DepthContext:
+    """A process's stages for the depth stage: prior, refiner and the source images."""
+
+    def __init__(self, cfg: DensifyConfig, image_dir: Path, source_views: dict, depth_unit: float, scale: float,
+                 stages: Optional[tuple] = None):
+        self.cfg, self.image_dir, self.depth_unit, self.scale = cfg, image_dir, depth_unit, scale
+        self.prior, self.refiner = stages if stages is not None else (make_prior(cfg), make_refiner(cfg))
+        self.sources = _SourceImages(source_views, image_dir, 4 * cfg.depth.mv_sources + 4)
+
+
+def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
+    """Image, mask, sparse depth, prior, alignment, refinement and the multi-view stage of
+    one view; the PNGs encoded. Runs in a worker or in the calling process."""
+    dcfg, view, name = ctx.cfg.depth, job.view, job.name
+    t0 = time.perf_counter()
+    try:
+        image = load_view_image(view, ctx.image_dir)
+        mask = load_view_mask(view, dcfg.mask_dir) if job.mask_file is not None else None
+    except SceneError as exc:
+        return _ViewOutcome(status=SKIPPED, reason=str(exc))
+    t_load = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    obs = _observations_in_mask(job.obs, mask) if mask is not None else job.obs
+    sparse = sparse_depth_from_observations(obs, view.height, view.width)
+    t_sparse = time.perf_counter() - t0 + job.t_obs
+    if sparse.count < dcfg.min_points:
+        return _ViewOutcome(status=SKIPPED, sparse_points=sparse.count,
+                            reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}")
+    try:
+        vd = densify_view(image, sparse, view.K, prior=ctx.prior, refiner=ctx.refiner,
+                          alignment=dcfg.alignment, lam=dcfg.lam)
+    except StageOutputError as exc:
+        return _ViewOutcome(status=SKIPPED, sparse_points=sparse.count, reason=f"{exc} (view {name})")
+    timings = {"load": t_load, "sparse": t_sparse, **vd.timings}
+    depth_sfm, mv_info, score_png = vd.depth, None, None
+    if dcfg.multiview:
+        t0 = time.perf_counter()
+        depth_sfm, score, mv_info = ctx.sources.refine(view, image, vd.depth, sparse.depth, ctx.cfg, job.sources)
+        score_png = export.encode_png(np.round(score * 255).astype(np.uint8))
+        timings["multiview"] = time.perf_counter() - t0
+    if mask is not None:
+        depth_sfm = np.where(mask, depth_sfm, 0).astype(np.float32)
+    depth = np.ascontiguousarray(depth_sfm * np.float32(ctx.scale), dtype=np.float32)
+    t0 = time.perf_counter()
+    depth_png = export.encode_depth_png(depth, ctx.depth_unit)
+    timings["encode"] = time.perf_counter() - t0
+    return _ViewOutcome(status=DONE, sparse_points=sparse.count, collisions=sparse.n_collisions, depth=depth,
+                        depth_png=depth_png, score_png=score_png, mv_info=mv_info, timings=timings)
+
+
+class _MultiViewSources:
+    """Source selection of the multi-view stage (in the coordinating process)."""
+
+    def __init__(self, rec, all_entries, entries, image_dir: Path, dcfg, tracks=None):
         from .multiview import select_sources
 
         self.views = {v.image_id: v for v, _, _ in all_entries if v is not None}
         self.image_dir = image_dir
         wanted = [v.image_id for v, _, _ in entries if v is not None]
-        self.sources = select_sources(rec, wanted, dcfg.mv_sources, candidates=list(self.views))
-        self._grey: dict[int, np.ndarray] = {}
-        self._cache_size = 4 * dcfg.mv_sources + 4
+        self.sources = select_sources(rec, wanted, dcfg.mv_sources, candidates=list(self.views), tracks=tracks)
 
     def fingerprint(self, view: View) -> str:
         parts = []
@@ -634,6 +706,14 @@ class _MultiViewSources:
             parts.append((v.name, v.source_camera_record(), stamp))
             parts.append(np.asarray(v.cam_from_world, dtype=np.float64))
         return _digest(*parts)
+
+
+class _SourceImages:
+    """A small cache of grey source images, and the multi-view refinement of one view."""
+
+    def __init__(self, views: dict, image_dir: Path, cache_size: int):
+        self.views, self.image_dir, self._cache_size = views, image_dir, cache_size
+        self._grey: dict[int, np.ndarray] = {}
 
     def _source(self, image_id: int):
         from .multiview import SourceView, to_grey
@@ -649,12 +729,12 @@ class _MultiViewSources:
         return SourceView(self._grey[image_id], v.K, v.cam_from_world)
 
     def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
-               cfg: DensifyConfig):
+               cfg: DensifyConfig, source_ids: list):
         """(refined depth (SfM units), photometric score, report entry)."""
         from .multiview import MultiViewParams, refine_depth
 
         sources, names, problems = [], [], []
-        for i in self.sources.get(view.image_id, []):
+        for i in source_ids:
             try:
                 sources.append(self._source(i))
                 names.append(self.views[i].name)
@@ -720,6 +800,21 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
     ws = Workspace(out_dir)
     with ws.open():
         return _fuse_stage(cfg, ws, image_dir, progress)
+
+
+#: points the preview draws of a streamed cloud (an evenly spaced subset)
+PREVIEW_POINTS = 2_000_000
+
+
+def _read_cloud(ply: Path, max_points: Optional[int] = None):
+    """A fused.ply back as a legacy point cloud, every k-th point when it holds more than
+    ``max_points`` (the streamed clouds of tiled runs)."""
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(ply))
+    if max_points is not None and len(pcd.points) > max_points:
+        pcd = pcd.uniform_down_sample(int(np.ceil(len(pcd.points) / max_points)))
+    return pcd
 
 
 def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) -> FuseStageResult:
@@ -814,12 +909,29 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
                       min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
                       single_view_score=fcfg.single_view_score)
-    outcome = fuse_views([FusionView(n, views[n].K, shift_pose(views[n].cam_from_world, origin)) for n in names],
-                         params,
-                         load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
-                         load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
-                         device=cfg.device, progress=progress)
-    if np.any(origin):
+    # without a mesh, a tiled run streams its points to fused.ply instead of holding them
+    writer = None if fcfg.mesh else PlyPointWriter(ws / "fused.ply", double=bool(np.any(origin)))
+
+    def sink(points, normals, colors):
+        writer.append(points + origin, normals, colors)
+
+    scratch = ws.state_dir / "fusion-scratch"
+    shutil.rmtree(scratch, ignore_errors=True)  # left by a killed run
+    try:
+        outcome = fuse_views([FusionView(n, views[n].K, shift_pose(views[n].cam_from_world, origin)) for n in names],
+                             params,
+                             load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
+                             load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
+                             device=cfg.device, progress=progress, tile_voxels=fcfg.tile_size,
+                             scratch_dir=scratch, points_sink=sink if writer is not None else None)
+    except BaseException:
+        if writer is not None:
+            writer.discard()
+        raise
+    streamed = outcome.point_cloud is None
+    if writer is not None and not streamed:
+        writer.discard()
+    if np.any(origin) and not streamed:
         shift_geometry(outcome.point_cloud, outcome.mesh, origin)
     t0 = time.perf_counter()
     units = stats_file.get("units") if stats_file else None
@@ -830,12 +942,18 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
         "params_from": source, "units": units or "units of the depth maps",
         "origin": origin.tolist(),
         "consistency_views": k, "rule": asdict(rule),
-        "mesh": fcfg.mesh, "views": len(names), "fused_points": len(outcome.point_cloud.points),
-        "mesh_vertices": len(outcome.mesh.vertices), "mesh_triangles": len(outcome.mesh.triangles),
+        "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
+        "points_streamed": streamed,
+        "mesh_vertices": 0 if streamed else len(outcome.mesh.vertices),
+        "mesh_triangles": 0 if streamed else len(outcome.mesh.triangles),
         "per_view": outcome.view_stats,
         "timings_s": dict(outcome.timings_s),
     }
-    files = {"fused.ply": export.point_cloud_ply(outcome.point_cloud)}
+    files, staged = {}, {}
+    if streamed:
+        staged["fused.ply"] = writer.finish()
+    else:
+        files["fused.ply"] = export.point_cloud_ply(outcome.point_cloud)
     if fcfg.mesh:
         mesh = outcome.mesh
         if fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth:
@@ -847,13 +965,13 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     report = ws.read_json(REPORT_FILE, {}) or {}
     report["fusion"] = summary
     files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
-    ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"])
+    ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"], staged=staged)
     fused = ws / "fused.ply"
     if fcfg.preview and summary["fused_points"] > 0:
         from .preview import write_preview
 
         t0 = time.perf_counter()
-        pcd = outcome.point_cloud
+        pcd = outcome.point_cloud if not streamed else _read_cloud(fused, PREVIEW_POINTS)
         try:
             write_preview(ws.root, image_dir, points=np.asarray(pcd.points),
                           colors=np.asarray(pcd.colors) if pcd.has_colors() else None)
@@ -864,13 +982,13 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
     formats = parse_formats(fcfg.export)
     if formats and summary["fused_points"] > 0:
         t0 = time.perf_counter()
-        pcd = outcome.point_cloud
-        writer = FormatWriter(ws, views, names, load_depth, load_color, np.asarray(pcd.points),
-                              np.asarray(pcd.colors) if pcd.has_colors() else None, neighbours)
+        pcd = outcome.point_cloud if not streamed else _read_cloud(fused)
+        formats_writer = FormatWriter(ws, views, names, load_depth, load_color, np.asarray(pcd.points),
+                                      np.asarray(pcd.colors) if pcd.has_colors() else None, neighbours)
         done = {}
         for fmt in formats:
-            done[fmt] = writer.colmap() if fmt == "colmap" else writer.nerfstudio() if fmt == "nerfstudio" \
-                else writer.gaussian_splatting(fcfg.gs_points)
+            done[fmt] = formats_writer.colmap() if fmt == "colmap" else formats_writer.nerfstudio() \
+                if fmt == "nerfstudio" else formats_writer.gaussian_splatting(fcfg.gs_points)
         summary["exports"] = {**done, "seconds": time.perf_counter() - t0}
         ws.update_report(fusion=summary)
     if summary["fused_points"] == 0:

@@ -33,7 +33,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "SceneError", "View", "find_model_dir", "read_reconstruction", "undistorted_pinhole", "pinhole_K",
     "iter_views", "view_from_record", "undistortion_maps", "load_view_image", "scene_depth_statistics",
-    "covisibility", "covisible_images",
+    "covisibility", "covisible_images", "TrackTable",
 ]
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -365,8 +365,78 @@ def load_view_mask(view: View, mask_dir: Path | str) -> Optional[np.ndarray]:
     return to_undistorted_grid(view, keep.astype(np.uint8), cv2.INTER_NEAREST) > 0
 
 
-def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
+@dataclass
+class TrackTable:
+    """Every SfM observation of a reconstruction as flat arrays (one pass over the tracks),
+    so that scene-wide statistics are array operations instead of loops over tracks.
+
+    Attributes
+    ----------
+    point_ids : (P,) int64 point3D ids, ascending. xyz : (P, 3) float64, world frame,
+        SfM units.
+    obs_point : (M,) int64 index into ``point_ids`` of each observation, grouped by point
+        (ascending), and within a point by image id.
+    obs_image : (M,) int64 image id of each observation. An image that observes a point
+        twice (a COLMAP model may hold that) has two rows; :meth:`unique` merges them.
+    point_start : (P + 1,) offsets of each point's observations in the ``obs_*`` arrays.
+    """
+
+    point_ids: np.ndarray
+    xyz: np.ndarray
+    obs_point: np.ndarray
+    obs_image: np.ndarray
+    point_start: np.ndarray
+
+    @classmethod
+    def from_reconstruction(cls, rec: pycolmap.Reconstruction) -> "TrackTable":
+        ids = np.fromiter(rec.points3D.keys(), dtype=np.int64, count=rec.num_points3D())
+        ids.sort()
+        xyz = np.empty((len(ids), 3))
+        images, lengths = [], np.empty(len(ids), np.int64)
+        for k, pid in enumerate(ids.tolist()):
+            p = rec.points3D[pid]
+            xyz[k] = p.xyz
+            im = sorted(el.image_id for el in p.track.elements)
+            images.append(im)
+            lengths[k] = len(im)
+        start = np.zeros(len(ids) + 1, np.int64)
+        np.cumsum(lengths, out=start[1:])
+        obs_image = np.fromiter((i for im in images for i in im), dtype=np.int64, count=int(start[-1]))
+        return cls(point_ids=ids, xyz=xyz, obs_point=np.repeat(np.arange(len(ids)), lengths),
+                   obs_image=obs_image, point_start=start)
+
+    def restricted(self, image_ids) -> "TrackTable":
+        """The table with the observations of ``image_ids`` only (points keep their index)."""
+        return self._kept(np.isin(self.obs_image, np.fromiter(image_ids, dtype=np.int64)))
+
+    def unique(self) -> "TrackTable":
+        """The table with one row per (point, image)."""
+        dup = np.r_[False, (self.obs_point[1:] == self.obs_point[:-1]) & (self.obs_image[1:] == self.obs_image[:-1])]
+        return self._kept(~dup)
+
+    def _kept(self, keep: np.ndarray) -> "TrackTable":
+        counts = np.bincount(self.obs_point[keep], minlength=len(self.point_ids))
+        start = np.zeros(len(self.point_ids) + 1, np.int64)
+        np.cumsum(counts, out=start[1:])
+        return TrackTable(self.point_ids, self.xyz, self.obs_point[keep], self.obs_image[keep], start)
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every ordered pair of distinct images observing the same point:
+        (image a, image b, point index), each (Q,) int64."""
+        lengths = np.diff(self.point_start)
+        per_obs = lengths[self.obs_point]
+        first = np.repeat(np.arange(len(self.obs_image)), per_obs)
+        offset = np.arange(len(first)) - np.repeat(np.cumsum(per_obs) - per_obs, per_obs)
+        second = self.point_start[self.obs_point[first]] + offset
+        keep = first != second
+        first, second = first[keep], second[keep]
+        return self.obs_image[first], self.obs_image[second], self.obs_point[first]
+
+
+def scene_depth_statistics(rec: pycolmap.Reconstruction, tracks: Optional[TrackTable] = None) -> dict:
     """Depth statistics of the SfM observations, in SfM units.
+
+    ``tracks``: the model's :class:`TrackTable`, when the caller has one.
 
     Returns
     -------
@@ -376,31 +446,28 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
     one outlier point cannot set it however many views observed it; ``median_focal``
     (pixels) and ``extent`` (diagonal of the 1-99 percentile box of the 3D points).
     """
-    zs, focals, pid_list = [], [], []
-    for im in rec.images.values():
-        if not im.has_pose:
-            continue
-        T = np.asarray(im.cam_from_world().matrix())
-        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
-        if not ids:
-            continue
-        ids = [i for i in ids if rec.exists_point3D(i)]
-        X = np.array([rec.points3D[i].xyz for i in ids])
-        if len(X) == 0:
-            continue
-        z = X @ T[2, :3] + T[2, 3]
-        ok = np.isfinite(z) & (z > 0)
-        zs.append(z[ok])
-        pid_list.append(np.asarray(ids, dtype=np.int64)[ok])
-        focals.append(rec.cameras[im.camera_id].mean_focal_length())
-    if not zs or sum(len(z) for z in zs) == 0:
+    posed = sorted(i for i, im in rec.images.items() if im.has_pose)
+    if not posed or rec.num_points3D() == 0:
         raise SceneError("the model has no 3D point in front of any camera")
-    z = np.concatenate(zs)
-    _, point_index = np.unique(np.concatenate(pid_list), return_inverse=True)
-    farthest = np.zeros(point_index.max() + 1)
-    np.maximum.at(farthest, point_index, z)
-    pts = np.array([p.xyz for p in rec.points3D.values()])
-    lo, hi = np.percentile(pts, [1, 99], axis=0)
+    tracks = (tracks or TrackTable.from_reconstruction(rec)).restricted(posed)
+    # per image, as ``X @ r + t``, so that the figures do not depend on the summation order
+    by_image = np.argsort(tracks.obs_image, kind="stable")
+    bounds = np.searchsorted(tracks.obs_image[by_image], posed + [max(posed) + 1])
+    z = np.empty(len(by_image))
+    for i, lo, hi in zip(posed, bounds[:-1], bounds[1:]):
+        T = np.asarray(rec.images[i].cam_from_world().matrix())
+        sel = by_image[lo:hi]
+        z[sel] = tracks.xyz[tracks.obs_point[sel]] @ T[2, :3] + T[2, 3]
+    ok = np.isfinite(z) & (z > 0)
+    if not ok.any():
+        raise SceneError("the model has no 3D point in front of any camera")
+    seen = np.unique(tracks.obs_image[ok])
+    focals = [rec.cameras[rec.images[int(i)].camera_id].mean_focal_length() for i in seen]
+    farthest = np.full(len(tracks.point_ids), -np.inf)
+    np.maximum.at(farthest, tracks.obs_point[ok], z[ok])
+    farthest = farthest[np.isfinite(farthest)]
+    z = z[ok]
+    lo, hi = np.percentile(tracks.xyz, [1, 99], axis=0)
     return dict(
         median_depth=float(np.median(z)), p02_depth=float(np.percentile(z, 2)),
         p98_depth=float(np.percentile(z, 98)), p999_depth=float(np.percentile(farthest, 99.9, method="lower")),
@@ -410,8 +477,12 @@ def scene_depth_statistics(rec: pycolmap.Reconstruction) -> dict:
 
 
 def covisibility(rec: pycolmap.Reconstruction, image_ids: list[int], *, min_shared: int = 10,
-                 max_neighbours: Optional[int] = None) -> dict[int, list[tuple[int, int]]]:
+                 max_neighbours: Optional[int] = None, tracks: Optional[TrackTable] = None
+                 ) -> dict[int, list[tuple[int, int]]]:
     """For each image, the images (among ``image_ids``) that share SfM points with it.
+
+    Computed as the sparse product ``A @ A.T`` of the image-by-point incidence matrix.
+    ``tracks``: the model's :class:`TrackTable`, when the caller has one.
 
     Returns
     -------
@@ -419,17 +490,28 @@ def covisibility(rec: pycolmap.Reconstruction, image_ids: list[int], *, min_shar
     by id), only neighbours sharing at least ``min_shared`` points, at most
     ``max_neighbours`` of them.
     """
-    wanted = set(image_ids)
-    shared: dict[int, dict[int, int]] = {i: {} for i in image_ids}
-    for p in rec.points3D.values():
-        ids = sorted({el.image_id for el in p.track.elements} & wanted)
-        for a in ids:
-            row = shared[a]
-            for b in ids:
-                if a != b:
-                    row[b] = row.get(b, 0) + 1
-    return {i: [(j, n) for j, n in sorted(shared[i].items(), key=lambda x: (-x[1], x[0]))
-                if n >= min_shared][:max_neighbours] for i in image_ids}
+    import scipy.sparse as sp
+
+    image_ids = [int(i) for i in image_ids]
+    out: dict[int, list[tuple[int, int]]] = {i: [] for i in image_ids}
+    if not image_ids:
+        return out
+    tracks = (tracks or TrackTable.from_reconstruction(rec)).restricted(image_ids).unique()
+    order = np.array(sorted(set(image_ids)), np.int64)
+    rows = np.searchsorted(order, tracks.obs_image)
+    A = sp.csr_matrix((np.ones(len(rows), np.int64), (rows, tracks.obs_point)),
+                      shape=(len(order), len(tracks.point_ids)))
+    C = (A @ A.T).tocoo()
+    keep = (C.row != C.col) & (C.data >= min_shared)
+    a, b, n = order[C.row[keep]], order[C.col[keep]], C.data[keep]
+    idx = np.lexsort((b, -n, a))  # by image, then most shared, then neighbour id
+    a, b, n = a[idx], b[idx], n[idx]
+    bounds = np.searchsorted(a, order, side="left"), np.searchsorted(a, order, side="right")
+    for i, lo, hi in zip(order.tolist(), *bounds):
+        if max_neighbours is not None:
+            hi = min(hi, lo + max_neighbours)
+        out[i] = list(zip(b[lo:hi].tolist(), n[lo:hi].tolist()))
+    return out
 
 
 def covisible_images(rec: pycolmap.Reconstruction, image_ids: list[int], k: int = 4,

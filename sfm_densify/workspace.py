@@ -233,11 +233,11 @@ class Workspace:
     def write_json(self, rel: str, obj: Any) -> Path:
         return self.write_bytes(rel, (json.dumps(obj, indent=2) + "\n").encode())
 
-    def write_depth(self, name: str, depth, depth_unit: float) -> Path:
+    def write_depth(self, name: str, depth, depth_unit: float, png_bytes: Optional[bytes] = None) -> Path:
         npy, png = self.depth_paths(name)
         self.prepare_file(png)
         self.prepare_file(npy)
-        export.write_depth(npy, png, depth, depth_unit)
+        export.write_depth(npy, png, depth, depth_unit, png_bytes)
         return npy
 
     def write_sparse_model(self, views: list, scale: float) -> None:
@@ -261,7 +261,8 @@ class Workspace:
 
     # ------------------------------------------------------------ final set
 
-    def commit(self, files: dict[str, bytes], remove: Iterable[str] = ()) -> None:
+    def commit(self, files: dict[str, bytes], remove: Iterable[str] = (), staged: Optional[dict[str, Path]] = None
+               ) -> None:
         """Replace a set of final files together (and delete ``remove``, relative paths).
 
         Each file is written to a temporary name beside its final one; then
@@ -269,8 +270,12 @@ class Workspace:
         renames are carried out and ``commit.json`` is removed. A run interrupted after
         the commit point finishes the renames on its next start (:meth:`recover`); one
         interrupted before it leaves only temporary files, which are removed.
+        ``staged``: final relative path -> a temporary file already written beside it
+        (see :func:`sfm_densify.export.stage_bytes`), renamed with the others.
         """
-        staged = {}
+        staged = dict(staged or {})
+        for rel in staged:
+            self.prepare_file(self.path(rel))
         try:
             for rel, data in files.items():
                 p = self.prepare_file(self.path(rel))

@@ -462,7 +462,7 @@ def street_scene(seed: int, length: float = 40.0) -> SceneMesh:
                 b.add(_box([1.4, 0.6, 0.25], [bx, y - side * 0.3, bz], 0.0), _hsv_to_rgb(rng.uniform(), 0.3, 0.8),
                       "facades")
             x, k = xe, k + 1
-        for _ in range(3):  # parked cars, posts, trees
+        for _ in range(max(3, int(round(length / 13.0)))):  # parked cars, posts, trees (3 per 40 m)
             cx = rng.uniform(2.0, x1 - 4.0)
             b.add(_box([3.8, 1.7, 1.4], [cx, side * 2.6, 0.7], 0.0), _hsv_to_rgb(rng.uniform(), 0.7, 0.8), "objects")
             px = rng.uniform(2.0, x1 - 2.0)

@@ -1,0 +1,224 @@
+"""Running the per-view work in worker processes, in order, with retries.
+
+The depth stage hands :func:`run_ordered` a stream of jobs and consumes the results in
+the order of the stream, whatever order the workers finish in, so that every output
+(depth files, ``views.jsonl``, the fused cloud) is the same for any worker count.
+
+Threads: ``workers x threads per worker = cores``. :func:`thread_plan` gives the split
+and :func:`limit_threads` applies it to numba, OpenCV, onnxruntime and BLAS in a process
+(onnxruntime and BLAS read their variables when they start, so workers get them in
+their environment before they import anything).
+
+Failures: a job whose worker process dies (killed, out of memory, a crash in native
+code) is run again alone in a fresh worker; if that worker dies too, the job's result is
+a :class:`JobFailed` with the reason. A Python exception raised by a job reaches the
+caller as it would with one process (the job function turns expected problems, such as
+an unreadable image, into results itself). Nothing a dead worker was computing is
+written: results travel back in memory and the coordinator writes them.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator, Optional
+
+logger = logging.getLogger(__name__)
+
+#: environment variables that set the thread count of the native libraries
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
+              "SFM_DENSIFY_ORT_THREADS")
+#: with ``workers=0`` (auto), fewer views than this run in the calling process (starting
+#: workers costs about a second each)
+AUTO_MIN_VIEWS = 16
+
+
+def cpu_count() -> int:
+    """Cores this process may use (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_plan(workers: int, n_jobs: int, cores: Optional[int] = None) -> tuple[int, int]:
+    """(worker processes, threads per worker) for ``n_jobs`` views.
+
+    ``workers`` 0 means one per core, in the calling process when fewer than
+    :data:`AUTO_MIN_VIEWS` views need computing; never more workers than jobs. Threads
+    per worker are ``max(1, cores // workers)``, so that workers x threads <= cores.
+    1 worker means the calling process itself.
+    """
+    cores = cores or cpu_count()
+    if workers == 0:
+        workers = cores if n_jobs >= AUTO_MIN_VIEWS else 1
+    workers = max(1, min(workers, n_jobs))
+    return workers, max(1, cores // workers)
+
+
+def limit_threads(threads: int) -> None:
+    """Set numba's and OpenCV's thread counts in this process (and the variables that
+    onnxruntime sessions opened later read)."""
+    import cv2
+    import numba
+
+    os.environ["SFM_DENSIFY_ORT_THREADS"] = str(threads)
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    cv2.setNumThreads(threads)
+
+
+@dataclass
+class JobFailed:
+    """The result of a job that failed twice: ``reason`` says how (exception or dead worker)."""
+
+    reason: str
+
+
+_WORKER_STATE: dict = {}
+
+
+def _init_worker(setup: Callable[[], Any], threads: int) -> None:
+    limit_threads(threads)
+    _WORKER_STATE["context"] = setup()
+
+
+def _run_in_worker(fn: Callable, job: Any) -> Any:
+    return fn(_WORKER_STATE["context"], job)
+
+
+def _mp_context():
+    import multiprocessing as mp
+
+    # spawn: numba's and Open3D's thread pools do not survive fork
+    return mp.get_context("spawn")
+
+
+class _Pool:
+    def __init__(self, setup, workers: int, threads: int):
+        self.args = (setup, workers, threads)
+        self.executor = self._start()
+
+    def _start(self, workers: Optional[int] = None) -> ProcessPoolExecutor:
+        setup, n, threads = self.args
+        saved = {k: os.environ.get(k) for k in THREAD_ENV}
+        os.environ.update({k: str(threads) for k in THREAD_ENV})
+        try:
+            return ProcessPoolExecutor(max_workers=workers or n, mp_context=_mp_context(),
+                                       initializer=_init_worker, initargs=(setup, threads))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+    def restart(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        self.executor = self._start()
+
+    def alone(self, fn, job) -> Any:
+        """Run one job (a retry) in a fresh single worker: its result, or JobFailed when its
+        worker dies again."""
+        ex = self._start(1)
+        try:
+            return ex.submit(_run_in_worker, fn, job).result()
+        except BrokenProcessPool:
+            return JobFailed("its worker process died twice (killed, out of memory, or a crash in native code)")
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
+
+
+def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]], *, setup: Callable[[], Any],
+                workers: int = 1, threads: Optional[int] = None, window: Optional[int] = None
+                ) -> Iterator[tuple[Any, Any]]:
+    """Yield ``(item, result)`` for every item of ``items``, in their order.
+
+    Parameters
+    ----------
+    fn : ``fn(context, job) -> result``; picklable (a module-level function) for workers.
+    items : ``(is_job, payload)`` pairs: jobs are computed, other payloads pass through
+        (their result is None) in their place in the order.
+    setup : ``setup() -> context``, called once per worker process (and once here for
+        ``workers=1``); picklable.
+    workers : processes; 1 runs every job in the calling process.
+    threads : threads per worker (default ``cores // workers``), applied in each worker.
+    window : jobs in flight at most (default ``2 * workers``); bounds the memory held by
+        finished results that wait for an earlier, slower one.
+
+    A job whose worker dies is retried once, alone; if it dies again its result is
+    :class:`JobFailed`. Exceptions propagate.
+    """
+    if workers <= 1:
+        context = setup()
+        for is_job, payload in items:
+            if not is_job:
+                yield payload, None
+                continue
+            yield payload, fn(context, payload)
+        return
+
+    threads = threads or max(1, cpu_count() // workers)
+    window = window or 2 * workers
+    pool = _Pool(setup, workers, threads)
+    pending: deque = deque()  # [payload, future or None]
+    try:
+        it = iter(items)
+        exhausted = False
+        while pending or not exhausted:
+            while not exhausted and sum(1 for _, f in pending if f is not None) < window:
+                try:
+                    is_job, payload = next(it)
+                except StopIteration:
+                    exhausted = True
+                    break
+                pending.append([payload, pool.executor.submit(_run_in_worker, fn, payload) if is_job else None])
+            if not pending:
+                break
+            payload, fut = pending.popleft()
+            if fut is None:
+                yield payload, None
+                continue
+            try:
+                out = fut.result()
+            except BrokenProcessPool:
+                # which job killed the pool is unknown: every unfinished one runs again alone
+                logger.warning("a worker process died; rerunning the views it may have held one by one")
+                redo = [payload] + [p for p, f in pending if f is not None and not _finished_ok(f)]
+                done = {id(p): f.result() for p, f in pending if f is not None and _finished_ok(f)}
+                results = {id(p): pool.alone(fn, p) for p in redo}
+                results.update(done)
+                pool.restart()
+                out = results[id(payload)]
+                for entry in pending:
+                    if entry[1] is not None:
+                        entry[1] = _Done(results[id(entry[0])])
+            yield payload, out
+    finally:
+        pool.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _finished_ok(fut) -> bool:
+    return fut.done() and not fut.cancelled() and fut.exception() is None
+
+
+class _Done:
+    """A finished result in place of a future (after a pool restart)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+    def done(self) -> bool:
+        return True
+
+    def cancelled(self) -> bool:
+        return False
+
+    def exception(self):
+        return None
