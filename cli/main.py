@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -44,6 +45,28 @@ def common_options(f):
     ]):
         f = o(f)
     return f
+
+
+def cluster_option(f):
+    return click.option(
+        "--scheduler", metavar="ADDRESS", default=None,
+        help="Run the per-view depth and the fusion tiles on a Dask cluster: the scheduler's address "
+             "(tcp://host:8786). Its workers must see IMAGE_DIR and OUT_DIR at the same paths; this process "
+             "holds OUT_DIR's lock and writes every output. Needs the [cluster] extra.")(f)
+
+
+@contextmanager
+def _client(scheduler: Optional[str]):
+    if scheduler is None:
+        yield None
+        return
+    from sfm_densify.parallel import dask_client
+
+    client = dask_client(scheduler)
+    try:
+        yield client
+    finally:
+        client.close()
 
 
 def run_options(f):
@@ -105,10 +128,11 @@ def cli() -> None:
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @config_options()
 @run_options
+@cluster_option
 @common_options
 @click.pass_context
 def run(ctx, sparse_dir: Path, image_dir: Path, out_dir: Path, overwrite: bool, strict: bool,
-        no_progress: bool, verbose: int, **kw) -> int:
+        scheduler: Optional[str], no_progress: bool, verbose: int, **kw) -> int:
     """Both stages: per-view depth of the COLMAP model in SPARSE_DIR (binary or text, or its
     parent holding 0/) whose images are in IMAGE_DIR, then fusion, into OUT_DIR (depth/,
     fused.ply, mesh.ply, report.json)."""
@@ -116,8 +140,10 @@ def run(ctx, sparse_dir: Path, image_dir: Path, out_dir: Path, overwrite: bool, 
 
     _setup_logging(verbose)
     cfg = _config(ctx, kw)
-    depth = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=not no_progress)
-    fused = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=not no_progress)
+    with _client(scheduler) as client:
+        depth = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=not no_progress,
+                            client=client)
+        fused = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=not no_progress, client=client)
     click.echo("\n".join(_depth_summary(depth.totals) + _fusion_summary(fused)
                          + [f"report: {out_dir / 'report.json'}"]))
     return _strict_status(strict, depth.totals)
@@ -129,17 +155,20 @@ def run(ctx, sparse_dir: Path, image_dir: Path, out_dir: Path, overwrite: bool, 
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @config_options(("depth", "top"))
 @run_options
+@cluster_option
 @common_options
 @click.pass_context
 def depth(ctx, sparse_dir: Path, image_dir: Path, out_dir: Path, overwrite: bool, strict: bool,
-          no_progress: bool, verbose: int, **kw) -> int:
+          scheduler: Optional[str], no_progress: bool, verbose: int, **kw) -> int:
     """The depth stage only: per-view depth maps, cameras and report in OUT_DIR (fuse them later
     with `sfm-densify fuse OUT_DIR`)."""
     from sfm_densify.pipeline import depth_stage
 
     _setup_logging(verbose)
     cfg = _config(ctx, kw, ("depth", "top"))
-    res = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=not no_progress)
+    with _client(scheduler) as client:
+        res = depth_stage(cfg, sparse_dir, image_dir, out_dir, overwrite=overwrite, progress=not no_progress,
+                          client=client)
     click.echo("\n".join(_depth_summary(res.totals) + [f"depth maps: {out_dir / 'depth'}"]))
     return _strict_status(strict, res.totals)
 
@@ -150,16 +179,19 @@ def depth(ctx, sparse_dir: Path, image_dir: Path, out_dir: Path, overwrite: bool
               help="Folder of the original images, for colours. Default: the one the depth stage recorded "
                    "in OUT_DIR/run.json.")
 @config_options(("fusion", "top"))
+@cluster_option
 @common_options
 @click.pass_context
-def fuse(ctx, out_dir: Path, image_dir: Optional[Path], no_progress: bool, verbose: int, **kw) -> int:
+def fuse(ctx, out_dir: Path, image_dir: Optional[Path], scheduler: Optional[str], no_progress: bool, verbose: int,
+         **kw) -> int:
     """The fusion stage only: fuse the depth maps in OUT_DIR/depth (with OUT_DIR/cameras.json
     beside them) into OUT_DIR/fused.ply and OUT_DIR/mesh.ply."""
     from sfm_densify.pipeline import fuse_stage
 
     _setup_logging(verbose)
     cfg = _config(ctx, kw, ("fusion", "top"))
-    res = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=not no_progress)
+    with _client(scheduler) as client:
+        res = fuse_stage(cfg, out_dir, image_dir=image_dir, progress=not no_progress, client=client)
     click.echo("\n".join(_fusion_summary(res)))
     return EXIT_OK
 

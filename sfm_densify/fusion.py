@@ -13,6 +13,7 @@ at integers.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from pathlib import Path
@@ -329,7 +330,7 @@ class TSDFFusion:
             return o3d.geometry.TriangleMesh()
         mesh = canonical_mesh(self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy())
         if len(mesh.vertices) == 0:
-            logger.warning("no surface has a TSDF weight above %.3g: the mesh is empty", wt)
+            logger.info("no surface has a TSDF weight above %.3g: the mesh (of this grid or tile) is empty", wt)
         mesh.compute_vertex_normals()
         return mesh
 
@@ -721,6 +722,54 @@ def _welded_mesh(parts: list):
     return canonical_mesh(mesh)
 
 
+@dataclass
+class TileTask:
+    """One tile of the fusion's second pass: its index (in tiles), the views that reach it
+    as ``(index, K, cam_from_world, blocks, twice blocks)`` with the blocks already
+    limited to the tile, its block count, and what to return: ``mode`` "mesh" (one grid:
+    the whole mesh), "part" (the mesh cut to the tile's core) or "points" (the vertices
+    in the core, with normals and colours)."""
+
+    tile: np.ndarray
+    tile_blocks: int
+    n_blocks: int
+    views: list
+    mode: str
+
+
+class _TileContext:
+    def __init__(self, params: FusionParams, device: str, scratch: "_Scratch"):
+        self.params, self.device, self.scratch = params, device, scratch
+
+
+def fuse_tile(ctx: _TileContext, task: TileTask):
+    """Integrate one tile's views into a grid sized to its blocks and extract it; runs in
+    this process or as a Dask task (the checked depth maps are then read from a scratch
+    folder every worker sees). Returns ``(result, seconds)``."""
+    t0 = time.perf_counter()
+    tsdf = TSDFFusion(ctx.params, device=ctx.device, block_count=int(BLOCK_SLACK * task.n_blocks) + 64)
+    for i, K, T, blocks, twice_blocks in task.views:
+        color = ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None
+        for suffix, b in (("", blocks), (".twice", twice_blocks)):
+            if b is not None and len(b):
+                tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), color, K, T, b)
+    t1 = time.perf_counter()
+    mesh = tsdf.mesh()
+    del tsdf
+    if task.mode == "mesh":
+        out = mesh
+    else:
+        side = task.tile_blocks * ctx.params.block_resolution * ctx.params.voxel_size
+        lo, hi = task.tile * side, (task.tile + 1) * side
+        if task.mode == "points":
+            v, c, _ = _mesh_arrays(mesh)
+            own = np.all((v >= lo) & (v < hi), axis=1)
+            out = (v[own], np.asarray(mesh.vertex_normals)[own], c[own] if c.shape[1] else None)
+        else:
+            out = _crop_to_core(mesh, lo, hi)
+    return out, {"integrate": t1 - t0, "extract": time.perf_counter() - t1}
+
+
 def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Callable[[str], np.ndarray],
                load_color: Callable[[str], Optional[np.ndarray]], neighbours: dict[str, list[str]],
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
@@ -728,8 +777,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
                progress: bool = True, tile_voxels: int = 0, max_blocks: int = 8000,
                scratch_dir: Optional[Path] = None,
-               points_sink: Optional[Callable[[np.ndarray, np.ndarray, np.ndarray], None]] = None
-               ) -> FusionOutcome:
+               points_sink: Optional[Callable[[np.ndarray, np.ndarray, np.ndarray], None]] = None,
+               client=None) -> FusionOutcome:
     """Geometric checks, confidence and TSDF fusion of a set of depth maps, in view order.
 
     Two passes: the first checks every view against its neighbours and records the TSDF
@@ -759,6 +808,9 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     points_sink : with tiles, ``sink(points, normals, colors)`` receives each tile's
         points (vertices inside its core) instead of building the cloud and mesh in
         memory; the outcome's mesh and point_cloud are then None.
+    client : a ``distributed.Client``: with tiles, each tile is a Dask task
+        (``scratch_dir`` must then be on storage its workers see). The result is the
+        same as here.
 
     Returns
     -------
@@ -811,41 +863,38 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
             members[(0, 0, 0)] = list(range(len(views)))
         logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
-        block_side = res * params.voxel_size
-        for tile in tqdm(tiles, desc="fusion", unit="tile", disable=not progress or len(tiles) == 1):
-            t1 = time.perf_counter()
-            if tiled:
-                n_blocks = int(_in_tile(_key_blocks(all_keys), tile, tile_blocks, TILE_MARGIN_BLOCKS).sum())
+        keys_blocks = _key_blocks(all_keys)
+        mode = "mesh" if not tiled else "points" if points_sink is not None else "part"
+
+        def tasks():
+            for tile in tiles:
+                entries = []
+                for i in members.get(tuple(tile.tolist()), []):
+                    kept = []
+                    for blocks in view_blocks[i]:
+                        if blocks is not None and tiled:
+                            blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
+                        kept.append(blocks)
+                    entries.append((i, views[i].K, views[i].cam_from_world, kept[0], kept[1]))
+                n_blocks = int(_in_tile(keys_blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS).sum()) if tiled \
+                    else len(all_keys)
+                yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode)
+
+        from .parallel import run_ordered
+
+        runner = run_ordered(fuse_tile, tasks(), setup=functools.partial(_TileContext, params, device, scratch),
+                             client=client if tiled else None)
+        for task, (out, seconds) in tqdm(runner, total=len(tiles), desc="fusion", unit="tile",
+                                         disable=not progress or len(tiles) == 1):
+            t_integrate += seconds["integrate"]
+            t_extract += seconds["extract"]
+            if mode == "mesh":
+                parts = out
+            elif mode == "points":
+                points_sink(*out)
+                n_points += len(out[0])
             else:
-                n_blocks = len(all_keys)
-            tsdf = TSDFFusion(params, device=device, block_count=int(BLOCK_SLACK * n_blocks) + 64)
-            for i in members.get(tuple(tile.tolist()), []):
-                view = views[i]
-                color = scratch.get(f"{i}.color") if scratch.has(f"{i}.color") else None
-                for suffix, blocks in zip(("", ".twice"), view_blocks[i]):
-                    if blocks is None:
-                        continue
-                    if tiled:
-                        blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
-                    if len(blocks):
-                        tsdf.integrate(scratch.get(f"{i}{suffix}"), color, view.K, view.cam_from_world, blocks)
-            t2 = time.perf_counter()
-            t_integrate += t2 - t1
-            mesh = tsdf.mesh()
-            del tsdf
-            if not tiled:
-                parts = mesh
-            else:
-                lo, hi = tile * tile_blocks * block_side, (tile + 1) * tile_blocks * block_side
-                if points_sink is not None:
-                    v, c, _ = _mesh_arrays(mesh)
-                    own = np.all((v >= lo) & (v < hi), axis=1)
-                    normals = np.asarray(mesh.vertex_normals)[own]
-                    points_sink(v[own], normals, c[own] if c.shape[1] else None)
-                    n_points += int(own.sum())
-                else:
-                    parts.append(_crop_to_core(mesh, lo, hi))
-            t_extract += time.perf_counter() - t2
+                parts.append(out)
         t2 = time.perf_counter()
         if points_sink is not None and tiled:
             mesh = pcd = None

@@ -132,9 +132,76 @@ class _Pool:
             ex.shutdown(wait=True, cancel_futures=True)
 
 
+_DASK_CONTEXTS: dict = {}
+
+
+def _run_on_dask(setup: Callable[[], Any], token: str, fn: Callable, job: Any) -> Any:
+    """A Dask task: the job, with its worker process's context built once per run."""
+    ctx = _DASK_CONTEXTS.get(token)
+    if ctx is None:
+        _DASK_CONTEXTS.clear()  # one run's stages at a time
+        ctx = _DASK_CONTEXTS[token] = setup()
+    return fn(ctx, job)
+
+
+def dask_client(scheduler: str):
+    """A ``distributed.Client`` of the scheduler at ``scheduler`` ("tcp://host:8786"), with a
+    clear error when the ``[cluster]`` extra is missing or the scheduler does not answer."""
+    from .errors import ConfigError
+
+    try:
+        from distributed import Client
+    except ImportError as exc:
+        raise ConfigError("option scheduler (--scheduler) needs Dask: pip install 'sfm-densify[cluster]'") from exc
+    try:
+        return Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"option scheduler (--scheduler): no Dask scheduler answers at {scheduler} ({exc})") from exc
+
+
+def _run_ordered_dask(client, fn, items, setup, window):
+    import uuid
+
+    from distributed import KilledWorker
+
+    token = uuid.uuid4().hex
+    setup_future = client.scatter(setup, broadcast=True)
+    slots = sum(client.nthreads().values()) or 1
+    window = window or 2 * slots
+    pending: deque = deque()
+    it = iter(items)
+    exhausted = False
+    try:
+        while pending or not exhausted:
+            while not exhausted and sum(1 for _, f in pending if f is not None) < window:
+                try:
+                    is_job, payload = next(it)
+                except StopIteration:
+                    exhausted = True
+                    break
+                fut = client.submit(_run_on_dask, setup_future, token, fn, payload, pure=False) if is_job else None
+                pending.append((payload, fut))
+            if not pending:
+                break
+            payload, fut = pending.popleft()
+            if fut is None:
+                yield payload, None
+                continue
+            try:
+                out = fut.result()
+            except KilledWorker as exc:
+                # the scheduler already retried it on other workers (distributed.scheduler.allowed-failures)
+                out = JobFailed(f"its Dask workers died running it ({exc})")
+            yield payload, out
+    finally:
+        for _, f in pending:
+            if f is not None:
+                f.cancel()
+
+
 def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]], *, setup: Callable[[], Any],
-                workers: int = 1, threads: Optional[int] = None, window: Optional[int] = None
-                ) -> Iterator[tuple[Any, Any]]:
+                workers: int = 1, threads: Optional[int] = None, window: Optional[int] = None,
+                client=None) -> Iterator[tuple[Any, Any]]:
     """Yield ``(item, result)`` for every item of ``items``, in their order.
 
     Parameters
@@ -149,9 +216,15 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
     window : jobs in flight at most (default ``2 * workers``); bounds the memory held by
         finished results that wait for an earlier, slower one.
 
+    client : a ``distributed.Client``: the jobs run as Dask tasks on its workers instead
+        (``workers`` and ``threads`` are the cluster's own); ``setup`` is scattered once.
+
     A job whose worker dies is retried once, alone; if it dies again its result is
     :class:`JobFailed`. Exceptions propagate.
     """
+    if client is not None:
+        yield from _run_ordered_dask(client, fn, items, setup, window)
+        return
     if workers <= 1:
         context = setup()
         for is_job, payload in items:

@@ -429,7 +429,7 @@ def _changed(old: Optional[dict], new: dict) -> list[str]:
 
 def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str, pycolmap.Reconstruction],
                 image_dir: Path | str, out_dir: Path | str, *, overwrite: bool = False,
-                progress: bool = True, preset: str = "default", **options) -> DepthStageResult:
+                progress: bool = True, preset: str = "default", client=None, **options) -> DepthStageResult:
     """Per-view dense depth of a COLMAP reconstruction, written to ``out_dir``.
 
     Parameters
@@ -444,6 +444,9 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
     progress : show a progress bar.
     preset, **options : a preset name and flat option overrides (when ``config`` is None,
         or on top of it).
+    client : a ``distributed.Client``: the views are Dask tasks on its workers (which
+        must see ``image_dir``); this process still holds the folder's lock and writes
+        every file. The depth maps are the same as a local run's.
 
     A resumed run reuses a finished view only when its fingerprint (camera, pose,
     observations, image file, PNG scale) is unchanged and its depth file is readable,
@@ -477,11 +480,11 @@ def depth_stage(config: Optional[DensifyConfig], reconstruction: Union[Path, str
         listed = set(read_image_list(cfg.depth.image_list, (im.name for im in rec.images.values() if im.has_pose)))
     inputs = [image_dir] + ([model_dir] if model_dir is not None else [])
     with ws.open(inputs):
-        return _depth_stage(cfg, rec, rec_input, image_dir, ws, overwrite, progress, listed)
+        return _depth_stage(cfg, rec, rec_input, image_dir, ws, overwrite, progress, listed, client)
 
 
 def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: Workspace, overwrite: bool,
-                 progress: bool, listed: Optional[set] = None) -> DepthStageResult:
+                 progress: bool, listed: Optional[set] = None, client=None) -> DepthStageResult:
     from tqdm import tqdm
 
     dcfg = cfg.depth
@@ -552,7 +555,13 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     setup = functools.partial(_DepthContext, cfg, image_dir, mv.views if mv is not None else {}, depth_unit, scale,
                               stages if workers == 1 else None)
     bar = tqdm(total=len(entries), desc="depth", unit="view", disable=not progress)
-    for payload, out in run_ordered(_compute_view, jobs, setup=setup, workers=workers, threads=threads):
+    if client is not None:
+        if not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str)):
+            raise ConfigError("a Dask client needs the prior and refiner given by name or file path, not as objects")
+        setup = functools.partial(_DepthContext, cfg, image_dir.resolve(), mv.views if mv is not None else {},
+                                  depth_unit, scale, None)
+    for payload, out in run_ordered(_compute_view, jobs, setup=setup, workers=workers, threads=threads,
+                                    client=client):
         bar.update(1)
         if not isinstance(payload, _ViewJob):
             if isinstance(payload, ViewRecord):
@@ -772,7 +781,7 @@ def _settings(cfg: DensifyConfig) -> dict:
 
 
 def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_dir: Optional[Path | str] = None,
-               progress: bool = True, preset: str = "default", **options) -> FuseStageResult:
+               progress: bool = True, preset: str = "default", client=None, **options) -> FuseStageResult:
     """Fuse the depth maps of a folder into ``fused.ply`` and ``mesh.ply``.
 
     Parameters
@@ -783,6 +792,8 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
     image_dir : where the original images are, for colours; default: the one recorded in
         ``run.json``. Without images the cloud has no colours (logged).
     progress : show a progress bar.
+    client : a ``distributed.Client``: the tiles of a tiled fusion are Dask tasks on its
+        workers (which must see ``out_dir``); the result is the same as a local run's.
 
     The TSDF voxel size and ``depth_max`` come from ``scene_stats.json`` (the SfM depth
     statistics), or, for a folder without it, from the depth maps themselves: the
@@ -799,7 +810,7 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
     cfg = _config(config, preset, options)
     ws = Workspace(out_dir)
     with ws.open():
-        return _fuse_stage(cfg, ws, image_dir, progress)
+        return _fuse_stage(cfg, ws, image_dir, progress, client)
 
 
 #: points the preview draws of a streamed cloud (an evenly spaced subset)
@@ -817,7 +828,7 @@ def _read_cloud(ply: Path, max_points: Optional[int] = None):
     return pcd
 
 
-def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) -> FuseStageResult:
+def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, client=None) -> FuseStageResult:
     import json
 
     fcfg = cfg.fusion
@@ -923,7 +934,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
                              load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
                              load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
                              device=cfg.device, progress=progress, tile_voxels=fcfg.tile_size,
-                             scratch_dir=scratch, points_sink=sink if writer is not None else None)
+                             scratch_dir=scratch, points_sink=sink if writer is not None else None, client=client)
     except BaseException:
         if writer is not None:
             writer.discard()
@@ -1004,7 +1015,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool) ->
 
 def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Path | str, out_dir: Path | str, *,
             config: Optional[DensifyConfig] = None, preset: str = "default", overwrite: bool = False,
-            progress: bool = True, **options) -> Result:
+            progress: bool = True, client=None, **options) -> Result:
     """Densify a COLMAP reconstruction: per-view metric depth, fused point cloud and mesh.
 
     Parameters
@@ -1017,6 +1028,10 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     preset : preset name ("default", "fast").
     overwrite : discard a previous run in ``out_dir`` instead of resuming it.
     progress : show progress bars.
+    client : a ``distributed.Client`` (the ``[cluster]`` extra): per-view depth tasks,
+        then tile-fusion tasks, run on its workers, which must see ``image_dir`` and
+        ``out_dir``; this process holds the folder's lock and writes every output. The
+        outputs equal a local run's.
     **options : flat option overrides (see :mod:`sfm_densify.config`), e.g. ``lam=2``.
 
     The output folder is locked for the whole run (both stages).
@@ -1032,8 +1047,9 @@ def densify(sparse_dir: Union[Path, str, pycolmap.Reconstruction], image_dir: Pa
     if not isinstance(sparse_dir, pycolmap.Reconstruction):
         inputs.append(find_model_dir(sparse_dir, cfg.depth.model_index))
     with ws.open(inputs):
-        depth = depth_stage(cfg, sparse_dir, image_dir, ws.root, overwrite=overwrite, progress=progress)
-        fused = fuse_stage(cfg, ws.root, image_dir=image_dir, progress=progress)
+        depth = depth_stage(cfg, sparse_dir, image_dir, ws.root, overwrite=overwrite, progress=progress,
+                            client=client)
+        fused = fuse_stage(cfg, ws.root, image_dir=image_dir, progress=progress, client=client)
         report = ws.read_json(REPORT_FILE, {})
     return Result(out_dir=ws.root, fused_ply=fused.fused_ply, mesh_ply=fused.mesh_ply, report=report,
                   views=depth.views)
