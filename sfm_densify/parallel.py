@@ -98,23 +98,27 @@ def _mp_context():
 
 
 class _Pool:
+    """Worker processes; while it lives, the thread variables are set to the workers'
+    share in this process's environment, which workers started on demand inherit."""
+
     def __init__(self, setup, workers: int, threads: int):
         self.args = (setup, workers, threads)
+        self._saved = {k: os.environ.get(k) for k in THREAD_ENV}
+        os.environ.update({k: str(threads) for k in THREAD_ENV})
         self.executor = self._start()
 
     def _start(self, workers: Optional[int] = None) -> ProcessPoolExecutor:
         setup, n, threads = self.args
-        saved = {k: os.environ.get(k) for k in THREAD_ENV}
-        os.environ.update({k: str(threads) for k in THREAD_ENV})
-        try:
-            return ProcessPoolExecutor(max_workers=workers or n, mp_context=_mp_context(),
-                                       initializer=_init_worker, initargs=(setup, threads))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        return ProcessPoolExecutor(max_workers=workers or n, mp_context=_mp_context(),
+                                   initializer=_init_worker, initargs=(setup, threads))
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        for k, v in self._saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
     def restart(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -271,7 +275,7 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
                         entry[1] = _Done(results[id(entry[0])])
             yield payload, out
     finally:
-        pool.executor.shutdown(wait=True, cancel_futures=True)
+        pool.close()
 
 
 def _finished_ok(fut) -> bool:

@@ -1,0 +1,22 @@
+"""Job functions for the worker-process tests (importable by spawned workers)."""
+
+import os
+
+
+def no_context():
+    return None
+
+
+def double_or_die(ctx, job):
+    """2 * job; the job "die" kills its worker process (as a crash in native code would)."""
+    if job == "die":
+        os._exit(3)
+    return 2 * job
+
+
+def thread_counts(ctx, job):
+    """The numba and OpenCV thread counts and the thread variables this worker runs with."""
+    import cv2
+    import numba
+
+    return numba.get_num_threads(), cv2.getNumThreads(), os.environ.get("OMP_NUM_THREADS")

@@ -1,0 +1,146 @@
+"""Speed-and-scale machinery with known answers: the track table against loops over the
+tracks, worker processes (order, identity, a dead worker, thread limits), tiled fusion
+against one grid, the streamed cloud, and a Dask LocalCluster against the local run."""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+import sfm_densify
+from sfm_densify.demo.scale import ScaleSpec, build_scale_project
+from sfm_densify.parallel import JobFailed, run_ordered, thread_plan
+from sfm_densify.scene import TrackTable, covisibility, scene_depth_statistics
+
+from helpers import workers as hw
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    """A synthetic street project: 12 views of 160x120, its model written from the ground truth."""
+    return build_scale_project(tmp_path_factory.mktemp("street"), ScaleSpec(n_views=12, width=160, height=120),
+                               progress=False)
+
+
+def digests(out: Path) -> dict:
+    return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.rglob("*"))
+            if p.is_file() and (p.suffix in (".npy", ".ply") or p.parent.name in ("confidence", "photometric"))}
+
+
+def test_scale_project_observations_reproject(street):
+    rec = pycolmap.Reconstruction(str(street / "sparse" / "0"))
+    assert rec.num_reg_images() == 12
+    errors, per_image = [], []
+    for im in rec.images.values():
+        T = np.asarray(im.cam_from_world().matrix())
+        K = rec.cameras[im.camera_id].calibration_matrix()
+        obs = im.get_observation_points2D()
+        per_image.append(len(obs))
+        for p in obs:
+            x = K @ (T[:, :3] @ rec.points3D[p.point3D_id].xyz + T[:, 3])
+            errors.append(np.linalg.norm(x[:2] / x[2] - p.xy))
+    # 0.5 px Gaussian noise per axis: the error's RMS is 0.5 * sqrt(2)
+    assert np.sqrt(np.mean(np.square(errors))) == pytest.approx(0.5 * np.sqrt(2), rel=0.15)
+    assert all(pt.track.length() >= 2 for pt in rec.points3D.values())
+    assert np.median(per_image) > 100
+
+
+def test_track_table_matches_loops(street):
+    rec = pycolmap.Reconstruction(str(street / "sparse" / "0"))
+    ids = sorted(rec.images)
+    shared = {}
+    for p in rec.points3D.values():
+        obs = sorted({el.image_id for el in p.track.elements})
+        for a in obs:
+            for b in obs:
+                if a != b:
+                    shared[(a, b)] = shared.get((a, b), 0) + 1
+    cov = covisibility(rec, ids, min_shared=1)
+    for a in ids:
+        expect = sorted(((b, n) for (x, b), n in shared.items() if x == a), key=lambda t: (-t[1], t[0]))
+        assert cov[a] == expect
+    z = [(rec.points3D[p.point3D_id].xyz @ np.asarray(im.cam_from_world().matrix())[2, :3]
+          + np.asarray(im.cam_from_world().matrix())[2, 3]) for im in rec.images.values()
+         for p in im.get_observation_points2D()]
+    stats = scene_depth_statistics(rec, TrackTable.from_reconstruction(rec))
+    assert stats["median_depth"] == pytest.approx(float(np.median(z)), rel=1e-12)
+    assert stats["max_depth"] == pytest.approx(float(np.max(z)), rel=1e-12)
+
+
+def test_thread_plan_never_oversubscribes():
+    assert thread_plan(0, 100, cores=2) == (2, 1)
+    assert thread_plan(0, 5, cores=2) == (1, 2)  # few views: this process, both cores
+    assert thread_plan(4, 2, cores=8) == (2, 4)  # never more workers than views
+    for w in range(0, 9):
+        n, t = thread_plan(w, 50, cores=8)
+        assert n * t <= 8 and t >= 1
+
+
+def test_workers_keep_order_and_a_dead_worker_is_skipped():
+    items = [(True, 1), (True, 2), (False, "resumed"), (True, "die"), (True, 4), (True, 5)]
+    out = list(run_ordered(hw.double_or_die, items, setup=hw.no_context, workers=2, threads=1))
+    assert [p for p, _ in out] == [1, 2, "resumed", "die", 4, 5]
+    assert [r for p, r in out if p not in ("die", "resumed")] == [2, 4, 8, 10]
+    failed = dict(out)["die"]
+    assert isinstance(failed, JobFailed) and "died twice" in failed.reason
+
+
+def test_workers_get_their_thread_share():
+    out = list(run_ordered(hw.thread_counts, [(True, i) for i in range(4)], setup=hw.no_context, workers=2,
+                           threads=1))
+    assert all(r == (1, 1, "1") for _, r in out)
+
+
+def test_workers_give_bit_identical_outputs(street, tmp_path):
+    outs = {}
+    for w in (1, 2):
+        outs[w] = tmp_path / f"w{w}"
+        res = sfm_densify.densify(street / "sparse" / "0", street / "images", outs[w], preset="default",
+                                  progress=False, workers=w)
+        assert res.report["depth"]["done"] == 12
+    a, b = digests(outs[1]), digests(outs[2])
+    assert len(a) > 30 and a == b
+
+
+def test_tiled_fusion_equals_one_grid(tiny_example, tmp_path):
+    from scipy.spatial import cKDTree
+
+    import open3d as o3d
+
+    one = tmp_path / "one"
+    res = sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, one, preset="fast", progress=False)
+    assert res.report["fusion"]["tiles"] == 1
+    voxel = res.report["fusion"]["params"]["voxel_size"]
+    outs = {}
+    for mesh in (True, False):
+        out = tmp_path / f"tiled_{mesh}"
+        res = sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, out, preset="fast",
+                                  progress=False, tile_size=32, mesh=mesh)
+        assert res.report["fusion"]["tiles"] > 4 and res.report["fusion"]["points_streamed"] is (not mesh)
+        outs[mesh] = out
+    # with a mesh, the welded tiles are the one-grid cloud and mesh, byte for byte
+    for name in ("fused.ply", "mesh.ply"):
+        assert (one / name).read_bytes() == (outs[True] / name).read_bytes()
+    # streamed without a mesh: the same points (in tile order); F-score at one voxel
+    a = np.asarray(o3d.io.read_point_cloud(str(one / "fused.ply")).points)
+    b = np.asarray(o3d.io.read_point_cloud(str(outs[False] / "fused.ply")).points)
+    precision = np.mean(cKDTree(a).query(b)[0] <= voxel)
+    recall = np.mean(cKDTree(b).query(a)[0] <= voxel)
+    assert 2 * precision * recall / (precision + recall) >= 0.99
+    assert len(a) == len(b) and np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
+
+
+def test_dask_cluster_equals_local_run(street, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    local = tmp_path / "local"
+    sfm_densify.densify(street / "sparse" / "0", street / "images", local, preset="fast", progress=False,
+                        tile_size=32, workers=1)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
+            distributed.Client(cl) as client:
+        res = sfm_densify.densify(street / "sparse" / "0", street / "images", tmp_path / "dask", preset="fast",
+                                  progress=False, tile_size=32, client=client)
+    assert res.report["fusion"]["tiles"] > 1
+    a, b = digests(local), digests(tmp_path / "dask")
+    assert len(a) > 20 and a == b
