@@ -242,7 +242,8 @@ class FusionConfig(_Section):
     """Options of the TSDF fusion of the depth maps (they do not change the depth maps)."""
 
     voxel_size: Optional[float] = option(
-        None, "TSDF voxel edge. Not given: the footprint of 2 pixels at the median SfM depth.",
+        None, "TSDF voxel edge. Not given: the footprint of 2 pixels at the median SfM depth (large scenes "
+              "are fused in tiles, see --tile-size).",
         unit="output units (SfM units, or metres with --scale)", minimum=0.0, min_exclusive=True)
     depth_max: Optional[float] = option(
         None, "Depths beyond this are not fused. Not given: 1.5 x the 98th percentile of SfM depths.",
@@ -285,8 +286,8 @@ class FusionConfig(_Section):
         0, "Edge of a spatial fusion tile (a multiple of 16). Each tile fuses only the views that reach it, "
            "so memory is bounded by the tile; tiles are cut and welded without seams, and give the same "
            "cloud and mesh as one grid. With --no-mesh a tiled run streams the points to fused.ply instead "
-           "of holding the cloud. 0: one grid when the scene needs at most 8,000 TSDF blocks (about 640 MB), "
-           "else tiles of 256.", unit="voxels", minimum=0)
+           "of holding the cloud. 0: one grid when the scene needs at most 4,000 TSDF blocks of 16^3 voxels (about 480 MB "
+           "with the hash map's slack), else tiles of 512.", unit="voxels", minimum=0)
     preview: bool = option(
         True, "Write OUT/preview.jpg: a few views as image | depth | confidence, and the fused cloud "
               "rendered from two SfM cameras.", flag="--preview/--no-preview")
@@ -343,9 +344,10 @@ class DensifyConfig(_Section):
     device: str = option("auto", "Device for TSDF fusion and ONNX models (auto: CUDA when available).",
                          choices=("auto", "cpu", "cuda"), signature=False)
     workers: int = option(
-        0, "Worker processes for the per-view depth stage; each gets cores / workers threads (numba, OpenCV, "
-           "onnxruntime, BLAS). 0: one per core, or this process alone when fewer than 16 views need "
-           "computing. Outputs are the same for any value.", unit="processes", minimum=0, signature=False)
+        0, "Worker processes for the per-view depth stage and for the tiles of a tiled fusion; each gets "
+           "cores / workers threads (numba, OpenCV, onnxruntime, BLAS, Open3D). 0: one per core, or this "
+           "process alone when fewer than 16 views (2 tiles) need computing. Outputs are the same for any "
+           "value.", unit="processes", minimum=0, signature=False)
     preset: str = field(default="default", metadata={})
 
     # ------------------------------------------------------------ building

@@ -221,27 +221,38 @@ def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
     return ("\n".join(header) + "\n").encode("ascii") + body
 
 
-class PlyPointWriter:
-    """A binary PLY point cloud written in pieces (points, normals, colours), for clouds
-    that are not held in memory: the records go to a temporary file beside ``path``, and
-    :meth:`finish` writes the header and the records to a second temporary file, ready
-    to be renamed into place (the layout is :func:`encode_ply`'s).
+class PlyStreamWriter:
+    """A point cloud and a mesh sharing their vertices, written in pieces for surfaces that
+    are not held in memory (the layouts are :func:`encode_ply`'s: x, y, z, normals,
+    colours; faces as a uchar count and int indices).
+
+    Vertex and face records go to temporary files beside ``points_path``;
+    :meth:`finish` writes each final file (header, then records) to a temporary file
+    beside it, ready to be renamed into place.
 
     Parameters
     ----------
-    path : the final file (it is not touched here).
+    points_path : the final point cloud (not touched here).
+    mesh_path : the final mesh, or None (faces are then refused).
+    origin : (3,) added to every vertex (the fusion frame's shift, output units).
     double : coordinates as float64 (georeferenced scenes) instead of float32.
     """
 
-    def __init__(self, path: Path | str, double: bool = False):
-        self.path, self.double, self.count = Path(path), double, 0
-        fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{self.path.stem}.", suffix=".records", dir=self.path.parent)
-        self._records_path = Path(tmp)
-        self._fh = os.fdopen(fd, "wb")
+    def __init__(self, points_path: Path | str, mesh_path: Optional[Path | str] = None, *,
+                 origin=(0.0, 0.0, 0.0), double: bool = False):
+        self.points_path = Path(points_path)
+        self.mesh_path = Path(mesh_path) if mesh_path is not None else None
+        self.origin, self.double = np.asarray(origin, np.float64), double
+        self.n_vertices = self.n_faces = 0
         self._dtype = None
+        self._files = {}
+        for part in ("vertices", "faces"):
+            fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{self.points_path.stem}.", suffix=f".{part}",
+                                       dir=self.points_path.parent)
+            self._files[part] = (Path(tmp), os.fdopen(fd, "wb"))
 
-    def append(self, points: np.ndarray, normals: Optional[np.ndarray], colors: Optional[np.ndarray]) -> None:
-        """Add (N, 3) points with their (N, 3) normals and (N, 3) colours in [0, 1] (or None)."""
+    def add_vertices(self, points: np.ndarray, normals: Optional[np.ndarray], colors: Optional[np.ndarray]) -> None:
+        """Append (N, 3) points (fusion frame) with (N, 3) normals and colours in [0, 1] (or None)."""
         f = "<f8" if self.double else "<f4"
         if self._dtype is None:
             fields = [("x", f), ("y", f), ("z", f)]
@@ -251,37 +262,101 @@ class PlyPointWriter:
                 fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
             self._dtype = np.dtype(fields)
         rec = np.zeros(len(points), dtype=self._dtype)
-        rec["x"], rec["y"], rec["z"] = (np.asarray(points, np.float64).reshape(-1, 3).T)
-        if "nx" in self._dtype.names and normals is not None and len(normals) == len(points):
+        xyz = np.asarray(points, np.float64).reshape(-1, 3) + self.origin
+        rec["x"], rec["y"], rec["z"] = xyz.T
+        if "nx" in self._dtype.names and normals is not None:
             rec["nx"], rec["ny"], rec["nz"] = np.asarray(normals, np.float64).reshape(-1, 3).T
-        if "red" in self._dtype.names and colors is not None and len(colors) == len(points):
+        if "red" in self._dtype.names and colors is not None:
             c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
             rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
-        self._fh.write(rec.tobytes())
-        self.count += len(points)
+        self._files["vertices"][1].write(rec.tobytes())
+        self.n_vertices += len(points)
 
-    def finish(self) -> Path:
-        """The complete PLY as a temporary file beside ``path`` (flushed); the records file is removed."""
-        self._fh.close()
+    def add_faces(self, faces: np.ndarray) -> None:
+        """Append (F, 3) triangles (global vertex indices)."""
+        if self.mesh_path is None:
+            raise ValueError("this writer has no mesh file")
+        rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rec["n"] = 3
+        rec["i"] = faces
+        self._files["faces"][1].write(rec.tobytes())
+        self.n_faces += len(faces)
+
+    def _header(self, faces: bool) -> bytes:
         dtype = self._dtype or np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
         ply_type = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
-        header = ["ply", "format binary_little_endian 1.0", f"element vertex {self.count}"]
+        header = ["ply", "format binary_little_endian 1.0", f"element vertex {self.n_vertices}"]
         header += [f"property {ply_type[t]} {n}" for n, t in dtype.descr]
+        if faces:
+            header += [f"element face {self.n_faces}", "property list uchar int vertex_indices"]
         header.append("end_header")
+        return ("\n".join(header) + "\n").encode("ascii")
+
+    def finish(self) -> dict[Path, Path]:
+        """final path -> a complete temporary file beside it (flushed); the record files are removed."""
+        for _, fh in self._files.values():
+            fh.close()
+        out = {}
         try:
-            out = stage_bytes(self.path, ("\n".join(header) + "\n").encode("ascii"))
-            with open(out, "ab") as dst, open(self._records_path, "rb") as src:
-                shutil.copyfileobj(src, dst, 1 << 22)
-                dst.flush()
-                os.fsync(dst.fileno())
+            targets = [(self.points_path, ("vertices",))]
+            if self.mesh_path is not None:
+                targets.append((self.mesh_path, ("vertices", "faces")))
+            for final, parts in targets:
+                tmp = stage_bytes(final, self._header(faces="faces" in parts))
+                out[final] = tmp
+                with open(tmp, "ab") as dst:
+                    for part in parts:
+                        with open(self._files[part][0], "rb") as src:
+                            shutil.copyfileobj(src, dst, 1 << 22)
+                    dst.flush()
+                    os.fsync(dst.fileno())
+        except BaseException:
+            for tmp in out.values():
+                tmp.unlink(missing_ok=True)
+            raise
         finally:
-            self._records_path.unlink(missing_ok=True)
+            self.discard()
         return out
 
     def discard(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
-        self._records_path.unlink(missing_ok=True)
+        """Close and remove the record files (the final files are not touched)."""
+        for path, fh in self._files.values():
+            if not fh.closed:
+                fh.close()
+            path.unlink(missing_ok=True)
+
+
+def read_ply_vertices(path: Path | str, max_points: Optional[int] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(N, 3) float64 points and (N, 3) float64 colours in [0, 1] (or None) of a binary
+    little-endian PLY as :func:`encode_ply` and :class:`PlyStreamWriter` write them, read
+    through a memory map: with ``max_points``, an evenly spaced subset, so that a cloud
+    larger than memory can be previewed."""
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4"}
+    with open(path, "rb") as fh:
+        header = b""
+        while not header.endswith(b"end_header\n"):
+            line = fh.readline()
+            if not line:
+                raise ValueError(f"{path}: not a PLY file (no end_header)")
+            header += line
+    fields, count, in_vertex = [], 0, False
+    for line in header.decode("ascii").splitlines():
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            in_vertex = parts[1] == "vertex"
+            count = int(parts[2]) if in_vertex else count
+        elif parts[:1] == ["property"] and in_vertex:
+            fields.append((parts[2], types[parts[1]]))
+        elif parts[:1] == ["format"] and parts[1] != "binary_little_endian":
+            raise ValueError(f"{path}: only binary little-endian PLY is read here")
+    rec = np.memmap(path, dtype=np.dtype(fields), mode="r", offset=len(header), shape=(count,))
+    step = max(1, int(np.ceil(count / max_points))) if max_points else 1
+    sub = np.array(rec[::step])
+    points = np.stack([sub["x"], sub["y"], sub["z"]], 1).astype(np.float64)
+    colors = None
+    if "red" in sub.dtype.names:
+        colors = np.stack([sub["red"], sub["green"], sub["blue"]], 1).astype(np.float64) / 255.0
+    return points, colors
 
 
 def point_cloud_ply(pcd) -> bytes:

@@ -61,13 +61,14 @@ def fusion_params_from_stats(
     stats: dict, *, scale: float = 1.0, voxel_size: Optional[float] = None,
     depth_max: Optional[float] = None, weight_threshold: float = FusionConfig().weight_threshold,
     pixels_per_voxel: float = 2.0,
-    max_voxels_per_axis: int = 768,
+    max_voxels_per_axis: Optional[int] = None,
 ) -> FusionParams:
     """Choose TSDF settings from the SfM depth statistics.
 
     The default voxel is the footprint of ``pixels_per_voxel`` pixels at the median
-    observation depth (median_depth / median_focal * pixels_per_voxel), enlarged if
-    the point extent would need more than ``max_voxels_per_axis`` voxels.
+    observation depth (median_depth / median_focal * pixels_per_voxel), whatever the
+    scene's extent (large scenes are fused in tiles); ``max_voxels_per_axis`` enlarges it
+    where the point extent would need more voxels than that.
 
     Parameters
     ----------
@@ -77,7 +78,8 @@ def fusion_params_from_stats(
     """
     if voxel_size is None:
         voxel_size = stats["median_depth"] / stats["median_focal"] * pixels_per_voxel
-        voxel_size = max(voxel_size, stats["extent"] / max_voxels_per_axis)
+        if max_voxels_per_axis:
+            voxel_size = max(voxel_size, stats["extent"] / max_voxels_per_axis)
         voxel_size *= scale
     if depth_max is None:
         depth_max = stats["p98_depth"] * 1.5 * scale
@@ -117,6 +119,27 @@ def fusion_params_from_depths(
                                     weight_threshold=weight_threshold)
 
 
+def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The order of ``np.lexsort`` by (x, y, z, then the colour channels): positions
+    first, the colours only among the few vertices that share a position."""
+    if not len(v):
+        return np.zeros(0, np.int64)
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    if not c.shape[1]:
+        return order
+    vs = v[order]
+    tie = np.all(vs[1:] == vs[:-1], axis=1)
+    if not tie.any():
+        return order
+    # runs of equal positions: re-sort each run by colour
+    starts = np.flatnonzero(np.r_[True, ~tie])
+    ends = np.r_[starts[1:], len(order)]
+    for a, b in zip(starts[ends - starts > 1], ends[ends - starts > 1]):
+        run = order[a:b]
+        order[a:b] = run[np.lexsort(c[run].T[::-1])]
+    return order
+
+
 def canonical_mesh(mesh):
     """The same mesh with vertices and triangles in a fixed order.
 
@@ -129,8 +152,7 @@ def canonical_mesh(mesh):
     v = np.asarray(mesh.vertices)
     c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
     t = np.asarray(mesh.triangles)
-    keys = np.concatenate([v, c], axis=1)
-    order = np.lexsort(keys.T[::-1]) if len(v) else np.zeros(0, int)
+    order = _position_colour_order(v, c)
     rank = np.empty(len(v), dtype=np.int64)
     rank[order] = np.arange(len(v))
     t = rank[t] if len(t) else t.reshape(0, 3)
@@ -598,7 +620,7 @@ def confidence_png(confidence: np.ndarray) -> np.ndarray:
 @dataclass
 class FusionOutcome:
     """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud`` (both
-    None when the points went to ``points_sink``), per-view ``view_stats`` (shares of kept,
+    None when the tiles went to a ``tile_sink``), per-view ``view_stats`` (shares of kept,
     supported and unchecked pixels), ``timings_s``, the number of ``tiles`` and the
     number of ``fused_points``."""
 
@@ -616,6 +638,8 @@ BLOCK_SLACK = 1.5
 #: tiles overlap by this many blocks, so that marching cubes at a tile's core border sees
 #: the same voxels as in one grid
 TILE_MARGIN_BLOCKS = 1
+#: tile edge (voxels) when the scene needs more than ``max_blocks`` blocks
+AUTO_TILE_VOXELS = 512
 _KEY_BIAS = 1 << 20
 
 
@@ -690,36 +714,135 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return v, c, np.asarray(mesh.triangles).reshape(-1, 3)
 
 
-def _crop_to_core(mesh, lo: np.ndarray, hi: np.ndarray):
-    """The triangles whose centroid lies in [lo, hi) (world frame), with their vertices."""
+@dataclass
+class TilePart:
+    """A tile's share of the surface: the vertices it owns (those in its core box, which
+    partition space) and the triangles whose centroid lies in its core.
+
+    Attributes
+    ----------
+    vertices, normals, colors : (V, 3) float64, fusion frame; colours in [0, 1] or None.
+    faces : (F, 3) int64: >= 0, an owned vertex (row of ``vertices``); < 0, ``-(k + 1)``,
+        row ``k`` of ``foreign``.
+    foreign : (K, 3) float64 positions of the vertices its triangles use that a
+        neighbouring tile owns (found there by exact position).
+    boundary : (V,) bool, owned vertices within one voxel of the core's faces (the only
+        ones a neighbour's triangles can use).
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    colors: Optional[np.ndarray]
+    faces: np.ndarray
+    foreign: np.ndarray
+    boundary: np.ndarray
+
+
+def tile_part(mesh, lo: np.ndarray, hi: np.ndarray, voxel: float, with_faces: bool = True) -> TilePart:
+    """Cut a tile's mesh (legacy, with normals) to its core ``[lo, hi)`` (fusion frame)."""
     v, c, t = _mesh_arrays(mesh)
-    centroid = v[t].mean(axis=1) if len(t) else np.zeros((0, 3))
-    keep = np.all((centroid >= lo) & (centroid < hi), axis=1)
-    t = t[keep]
-    used = np.unique(t)
-    remap = np.full(len(v), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    return v[used], c[used], remap[t]
+    n = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else np.zeros_like(v)
+    own = np.all((v >= lo) & (v < hi), axis=1)
+    index = np.full(len(v), -1, np.int64)
+    index[own] = np.arange(int(own.sum()))
+    faces, foreign = np.zeros((0, 3), np.int64), np.zeros((0, 3))
+    if with_faces and len(t):
+        centroid = (v[t[:, 0]] + v[t[:, 1]] + v[t[:, 2]]) / 3.0
+        keep = np.all((centroid >= lo) & (centroid < hi), axis=1)
+        t = t[keep]
+        faces = index[t]
+        outside = np.unique(t[faces < 0])
+        slot = np.full(len(v), -1, np.int64)
+        slot[outside] = np.arange(len(outside))
+        faces = np.where(faces >= 0, faces, -(slot[t] + 1))
+        foreign = v[outside]
+    vo = v[own]
+    boundary = np.any((vo - lo < voxel) | (hi - vo <= voxel), axis=1)
+    return TilePart(vertices=vo, normals=n[own], colors=c[own] if c.shape[1] else None, faces=faces,
+                    foreign=foreign, boundary=boundary)
 
 
-def _welded_mesh(parts: list):
-    """One mesh from tile parts, vertices at identical positions (and colours) merged."""
+_XYZ = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+
+
+def _as_keys(xyz: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(xyz, dtype="<f8").view(_XYZ).reshape(-1)
+
+
+class TileAssembler:
+    """Joins tile parts into one vertex list and one face list, in tile order: each part's
+    vertices get the next global indices, its triangles are resolved at once where they
+    use only its own vertices, and the few that use a neighbour's vertex (by exact
+    position: both tiles compute the same voxels) once every tile has been added.
+
+    ``on_vertices(vertices, normals, colors)`` and ``on_faces(faces)`` receive the pieces
+    (global indices); nothing else is kept but the tile-border vertices.
+    """
+
+    def __init__(self, on_vertices: Callable, on_faces: Callable):
+        self.on_vertices, self.on_faces = on_vertices, on_faces
+        self.count = 0
+        self.n_faces = 0
+        self._border_keys, self._border_index, self._pending = [], [], []
+
+    def add(self, part: TilePart) -> None:
+        offset = self.count
+        if len(part.vertices):
+            self.on_vertices(part.vertices, part.normals, part.colors)
+        self.count += len(part.vertices)
+        self._border_keys.append(_as_keys(part.vertices[part.boundary]))
+        self._border_index.append(offset + np.flatnonzero(part.boundary))
+        if not len(part.faces):
+            return
+        local = np.all(part.faces >= 0, axis=1)
+        if local.any():
+            self._faces(part.faces[local] + offset)
+        if (~local).any():
+            f = part.faces[~local]
+            refs = np.where(f >= 0, f + offset, 0)
+            self._pending.append((refs, f < 0, part.foreign[np.where(f < 0, -f - 1, 0)]))
+
+    def _faces(self, faces: np.ndarray) -> None:
+        self.on_faces(faces)
+        self.n_faces += len(faces)
+
+    def finish(self) -> None:
+        """Resolve the triangles that cross tile borders (raises if a vertex is missing)."""
+        if not self._pending:
+            return
+        keys = np.concatenate(self._border_keys) if self._border_keys else np.zeros(0, _XYZ)
+        index = np.concatenate(self._border_index) if self._border_index else np.zeros(0, np.int64)
+        order = np.argsort(keys, kind="stable")
+        keys, index = keys[order], index[order]
+        for refs, is_foreign, xyz in self._pending:
+            want = _as_keys(xyz.reshape(-1, 3)).reshape(xyz.shape[:2])
+            pos = np.clip(np.searchsorted(keys, want), 0, max(len(keys) - 1, 0))
+            found = (keys[pos] == want) if len(keys) else np.zeros(want.shape, bool)
+            if np.any(is_foreign & ~found):
+                raise RuntimeError("a triangle at a tile border uses a vertex no tile owns")
+            self._faces(np.where(is_foreign, index[pos], refs))
+        self._pending.clear()
+
+
+def assemble_in_memory(parts: list):
+    """A legacy mesh (canonical order, vertex normals recomputed) from tile parts."""
     import open3d as o3d
 
-    parts = [p for p in parts if len(p[0])]
-    if not parts:
+    vs, ns, cs, fs = [], [], [], []
+    asm = TileAssembler(lambda v, n, c: (vs.append(v), ns.append(n), cs.append(c)), fs.append)
+    for p in parts:
+        asm.add(p)
+    asm.finish()
+    if not vs:
         return o3d.geometry.TriangleMesh()
-    v = np.concatenate([p[0] for p in parts])
-    c = np.concatenate([p[1] for p in parts])
-    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
-    t = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
-    keys = np.concatenate([v, c], axis=1)
-    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[first]),
-                                     o3d.utility.Vector3iVector(inverse.reshape(-1)[t].astype(np.int32)))
-    if c.shape[1]:
-        mesh.vertex_colors = o3d.utility.Vector3dVector(c[first])
-    return canonical_mesh(mesh)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.concatenate(vs)),
+                                     o3d.utility.Vector3iVector(np.concatenate(fs).astype(np.int32) if fs
+                                                                else np.zeros((0, 3), np.int32)))
+    if all(c is not None for c in cs):
+        mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(cs))
+    mesh = canonical_mesh(mesh)
+    mesh.compute_vertex_normals()
+    return mesh
 
 
 @dataclass
@@ -727,8 +850,7 @@ class TileTask:
     """One tile of the fusion's second pass: its index (in tiles), the views that reach it
     as ``(index, K, cam_from_world, blocks, twice blocks)`` with the blocks already
     limited to the tile, its block count, and what to return: ``mode`` "mesh" (one grid:
-    the whole mesh), "part" (the mesh cut to the tile's core) or "points" (the vertices
-    in the core, with normals and colours)."""
+    the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces)."""
 
     tile: np.ndarray
     tile_blocks: int
@@ -760,13 +882,8 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
         out = mesh
     else:
         side = task.tile_blocks * ctx.params.block_resolution * ctx.params.voxel_size
-        lo, hi = task.tile * side, (task.tile + 1) * side
-        if task.mode == "points":
-            v, c, _ = _mesh_arrays(mesh)
-            own = np.all((v >= lo) & (v < hi), axis=1)
-            out = (v[own], np.asarray(mesh.vertex_normals)[own], c[own] if c.shape[1] else None)
-        else:
-            out = _crop_to_core(mesh, lo, hi)
+        out = tile_part(mesh, task.tile * side, (task.tile + 1) * side, ctx.params.voxel_size,
+                        with_faces=task.mode == "part")
     return out, {"integrate": t1 - t0, "extract": time.perf_counter() - t1}
 
 
@@ -775,10 +892,10 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                angle_centers: Optional[dict[str, np.ndarray]] = None,
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
-               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 8000,
+               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 4000,
                scratch_dir: Optional[Path] = None,
-               points_sink: Optional[Callable[[np.ndarray, np.ndarray, np.ndarray], None]] = None,
-               client=None) -> FusionOutcome:
+               tile_sink: Optional[TileAssembler] = None, with_faces: bool = True,
+               workers: int = 1, client=None) -> FusionOutcome:
     """Geometric checks, confidence and TSDF fusion of a set of depth maps, in view order.
 
     Two passes: the first checks every view against its neighbours and records the TSDF
@@ -800,14 +917,17 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     device : "cpu", "cuda" or "auto" for the TSDF.
     tile_voxels : edge of a spatial tile, voxels (a multiple of the block resolution);
         0: one grid when the scene touches at most ``max_blocks`` blocks, else tiles of
-        256 voxels. Each tile integrates only the views that reach it and only its own
+        :data:`AUTO_TILE_VOXELS`. Each tile integrates only the views that reach it and only its own
         blocks (plus a margin of one block), so memory is bounded by the tile; the tile
         meshes are cut at the tile borders and welded, and equal the one-grid mesh.
     max_blocks : the block budget of one grid (80 KiB per block of 16^3 voxels).
     scratch_dir : folder for the checked depth maps between the passes (None: memory).
-    points_sink : with tiles, ``sink(points, normals, colors)`` receives each tile's
-        points (vertices inside its core) instead of building the cloud and mesh in
+    tile_sink : with tiles, a :class:`TileAssembler` that receives each tile's part
+        (streamed to files by the caller) instead of building the mesh and cloud in
         memory; the outcome's mesh and point_cloud are then None.
+    with_faces : with ``tile_sink``, False sends the tiles' vertices only (no mesh).
+    workers : worker processes for the tiles (0: one per core when there are 2 tiles or
+        more; the tiles then need ``scratch_dir``); the result is the same for any value.
     client : a ``distributed.Client``: with tiles, each tile is a Dask task
         (``scratch_dir`` must then be on storage its workers see). The result is the
         same as here.
@@ -851,7 +971,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                                              if b is not None] or [np.zeros(0, np.int64)]))
         res = params.block_resolution
         tiled = tile_voxels > 0 or len(all_keys) > max_blocks
-        tile_blocks = max(1, (tile_voxels or 256) // res) if tiled else 0
+        tile_blocks = max(1, (tile_voxels or AUTO_TILE_VOXELS) // res) if tiled else 0
         members: dict[tuple, list[int]] = {}
         if tiled:
             tiles = tiles_of_blocks(_key_blocks(all_keys), tile_blocks)
@@ -864,7 +984,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
         keys_blocks = _key_blocks(all_keys)
-        mode = "mesh" if not tiled else "points" if points_sink is not None else "part"
+        mode = "mesh" if not tiled else "part" if (tile_sink is None or with_faces) else "points"
 
         def tasks():
             for tile in tiles:
@@ -880,28 +1000,37 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                     else len(all_keys)
                 yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode)
 
-        from .parallel import run_ordered
+        from .parallel import run_ordered, thread_plan
 
+        n_workers, threads = thread_plan(workers, len(tiles), auto_min_jobs=2) if tiled else (1, None)
+        if scratch.folder is None:
+            n_workers = 1
         runner = run_ordered(fuse_tile, tasks(), setup=functools.partial(_TileContext, params, device, scratch),
-                             client=client if tiled else None)
-        for task, (out, seconds) in tqdm(runner, total=len(tiles), desc="fusion", unit="tile",
-                                         disable=not progress or len(tiles) == 1):
+                             workers=n_workers, threads=threads, client=client if tiled else None)
+        from .errors import DensifyError
+        from .parallel import JobFailed
+
+        for task, result in tqdm(runner, total=len(tiles), desc="fusion", unit="tile",
+                                 disable=not progress or len(tiles) == 1):
+            if isinstance(result, JobFailed):
+                raise DensifyError(f"fusion tile {tuple(task.tile.tolist())} ({len(task.views)} views) failed: "
+                                   f"{result.reason}")
+            out, seconds = result
             t_integrate += seconds["integrate"]
             t_extract += seconds["extract"]
             if mode == "mesh":
                 parts = out
-            elif mode == "points":
-                points_sink(*out)
-                n_points += len(out[0])
+            elif tile_sink is not None:
+                tile_sink.add(out)
             else:
                 parts.append(out)
         t2 = time.perf_counter()
-        if points_sink is not None and tiled:
+        if tile_sink is not None and tiled:
+            tile_sink.finish()
             mesh = pcd = None
+            n_points = tile_sink.count
         else:
-            mesh = parts if not tiled else _welded_mesh(parts)
-            if tiled:
-                mesh.compute_vertex_normals()
+            mesh = parts if not tiled else assemble_in_memory(parts)
             pcd = point_cloud_of(mesh)
             n_points = len(pcd.points)
         t_extract += time.perf_counter() - t2

@@ -45,17 +45,18 @@ def cpu_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def thread_plan(workers: int, n_jobs: int, cores: Optional[int] = None) -> tuple[int, int]:
-    """(worker processes, threads per worker) for ``n_jobs`` views.
+def thread_plan(workers: int, n_jobs: int, cores: Optional[int] = None,
+                auto_min_jobs: int = AUTO_MIN_VIEWS) -> tuple[int, int]:
+    """(worker processes, threads per worker) for ``n_jobs`` jobs.
 
     ``workers`` 0 means one per core, in the calling process when fewer than
-    :data:`AUTO_MIN_VIEWS` views need computing; never more workers than jobs. Threads
+    ``auto_min_jobs`` jobs need computing; never more workers than jobs. Threads
     per worker are ``max(1, cores // workers)``, so that workers x threads <= cores.
     1 worker means the calling process itself.
     """
     cores = cores or cpu_count()
     if workers == 0:
-        workers = cores if n_jobs >= AUTO_MIN_VIEWS else 1
+        workers = cores if n_jobs >= auto_min_jobs else 1
     workers = max(1, min(workers, n_jobs))
     return workers, max(1, cores // workers)
 
@@ -90,6 +91,34 @@ def _run_in_worker(fn: Callable, job: Any) -> Any:
     return fn(_WORKER_STATE["context"], job)
 
 
+def _hide_main() -> dict:
+    """Keep spawned workers from running the caller's script again.
+
+    A spawned child imports the parent's ``__main__`` (by its spec or file) before it
+    runs anything; a user's script without an ``if __name__ == "__main__"`` guard would
+    then densify again in every worker. Every job and setup here lives in this package,
+    so the workers need nothing from ``__main__``: while the pool lives, its spec and
+    file are hidden from multiprocessing (and put back afterwards).
+    """
+    import sys
+
+    main = sys.modules.get("__main__")
+    saved = {}
+    for attr in ("__spec__", "__file__"):
+        if main is not None and getattr(main, attr, None) is not None:
+            saved[attr] = getattr(main, attr)
+            setattr(main, attr, None)
+    return saved
+
+
+def _restore_main(saved: dict) -> None:
+    import sys
+
+    main = sys.modules.get("__main__")
+    for attr, value in saved.items():
+        setattr(main, attr, value)
+
+
 def _mp_context():
     import multiprocessing as mp
 
@@ -105,6 +134,7 @@ class _Pool:
         self.args = (setup, workers, threads)
         self._saved = {k: os.environ.get(k) for k in THREAD_ENV}
         os.environ.update({k: str(threads) for k in THREAD_ENV})
+        self._main = _hide_main()
         self.executor = self._start()
 
     def _start(self, workers: Optional[int] = None) -> ProcessPoolExecutor:
@@ -114,6 +144,7 @@ class _Pool:
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
+        _restore_main(self._main)
         for k, v in self._saved.items():
             if v is None:
                 os.environ.pop(k, None)

@@ -37,11 +37,11 @@ import numpy as np
 import pycolmap
 
 from . import export
-from .export import PlyPointWriter
+from .export import PlyStreamWriter
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, SfmDensifyError, StageOutputError
-from .fusion import (FilterRule, FusionView, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
+from .fusion import (FilterRule, FusionView, TileAssembler, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
@@ -814,18 +814,14 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
 
 
 #: points the preview draws of a streamed cloud (an evenly spaced subset)
-PREVIEW_POINTS = 2_000_000
+PREVIEW_POINTS = 1_000_000
 
 
-def _read_cloud(ply: Path, max_points: Optional[int] = None):
-    """A fused.ply back as a legacy point cloud, every k-th point when it holds more than
-    ``max_points`` (the streamed clouds of tiled runs)."""
+def _read_cloud(ply: Path):
+    """A streamed fused.ply back as a legacy point cloud (for the exports, which need it whole)."""
     import open3d as o3d
 
-    pcd = o3d.io.read_point_cloud(str(ply))
-    if max_points is not None and len(pcd.points) > max_points:
-        pcd = pcd.uniform_down_sample(int(np.ceil(len(pcd.points) / max_points)))
-    return pcd
+    return o3d.io.read_point_cloud(str(ply))
 
 
 def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, client=None) -> FuseStageResult:
@@ -920,12 +916,10 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
                       min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
                       single_view_score=fcfg.single_view_score)
-    # without a mesh, a tiled run streams its points to fused.ply instead of holding them
-    writer = None if fcfg.mesh else PlyPointWriter(ws / "fused.ply", double=bool(np.any(origin)))
-
-    def sink(points, normals, colors):
-        writer.append(points + origin, normals, colors)
-
+    # a tiled run streams its surface to fused.ply and mesh.ply instead of holding it
+    writer = PlyStreamWriter(ws / "fused.ply", (ws / "mesh.ply") if fcfg.mesh else None, origin=origin,
+                             double=bool(np.any(origin)))
+    assembler = TileAssembler(writer.add_vertices, writer.add_faces)
     scratch = ws.state_dir / "fusion-scratch"
     shutil.rmtree(scratch, ignore_errors=True)  # left by a killed run
     try:
@@ -934,13 +928,14 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
                              load_depth=load_depth, load_color=load_color, neighbours=neighbours, rule=rule,
                              load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
                              device=cfg.device, progress=progress, tile_voxels=fcfg.tile_size,
-                             scratch_dir=scratch, points_sink=sink if writer is not None else None, client=client)
+                             scratch_dir=scratch, tile_sink=assembler, with_faces=fcfg.mesh, workers=cfg.workers,
+                             client=client)
     except BaseException:
-        if writer is not None:
-            writer.discard()
+        writer.discard()
         raise
     streamed = outcome.point_cloud is None
-    if writer is not None and not streamed:
+    staged_files = writer.finish() if streamed else {}
+    if not streamed:
         writer.discard()
     if np.any(origin) and not streamed:
         shift_geometry(outcome.point_cloud, outcome.mesh, origin)
@@ -955,17 +950,19 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
         "consistency_views": k, "rule": asdict(rule),
         "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
         "points_streamed": streamed,
-        "mesh_vertices": 0 if streamed else len(outcome.mesh.vertices),
-        "mesh_triangles": 0 if streamed else len(outcome.mesh.triangles),
+        "mesh_vertices": writer.n_vertices if streamed else len(outcome.mesh.vertices),
+        "mesh_triangles": writer.n_faces if streamed else len(outcome.mesh.triangles),
         "per_view": outcome.view_stats,
         "timings_s": dict(outcome.timings_s),
     }
-    files, staged = {}, {}
-    if streamed:
-        staged["fused.ply"] = writer.finish()
-    else:
+    files, staged = {}, {str(final.relative_to(ws.root)): tmp for final, tmp in staged_files.items()}
+    if not streamed:
         files["fused.ply"] = export.point_cloud_ply(outcome.point_cloud)
-    if fcfg.mesh:
+    if streamed and fcfg.mesh and (fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth):
+        logger.warning("--mesh-clean, --mesh-decimate and --mesh-smooth need the whole mesh in memory: not applied "
+                       "to the streamed mesh of a tiled fusion (%d tiles)", outcome.tiles)
+        summary["mesh_post"] = "not applied (tiled fusion streams the mesh)"
+    if fcfg.mesh and not streamed:
         mesh = outcome.mesh
         if fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth:
             mesh, summary["mesh_post"] = clean_mesh(mesh, decimate_faces=fcfg.mesh_decimate, clean=fcfg.mesh_clean,
@@ -982,10 +979,13 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
         from .preview import write_preview
 
         t0 = time.perf_counter()
-        pcd = outcome.point_cloud if not streamed else _read_cloud(fused, PREVIEW_POINTS)
+        if streamed:
+            points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS)
+        else:
+            pcd = outcome.point_cloud
+            points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)
         try:
-            write_preview(ws.root, image_dir, points=np.asarray(pcd.points),
-                          colors=np.asarray(pcd.colors) if pcd.has_colors() else None)
+            write_preview(ws.root, image_dir, points=points, colors=colors)
         except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
             logger.warning("no preview.jpg: %s", exc)
         summary["timings_s"]["preview"] = time.perf_counter() - t0

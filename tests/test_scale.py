@@ -104,32 +104,65 @@ def test_workers_give_bit_identical_outputs(street, tmp_path):
     assert len(a) > 30 and a == b
 
 
-def test_tiled_fusion_equals_one_grid(tiny_example, tmp_path):
-    from scipy.spatial import cKDTree
+def _faces_by_position(mesh) -> np.ndarray:
+    """(F, 9) the triangles as their corners' coordinates, corners and triangles sorted."""
+    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    f = v[t]
+    order = np.lexsort((f[:, :, 2], f[:, :, 1], f[:, :, 0]), axis=1)
+    rows = np.take_along_axis(f, order[:, :, None], 1).reshape(len(f), 9)
+    return rows[np.lexsort(rows.T[::-1])]
 
+
+def test_tiled_fusion_equals_one_grid(tiny_example, tmp_path):
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     one = tmp_path / "one"
     res = sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, one, preset="fast", progress=False)
-    assert res.report["fusion"]["tiles"] == 1
+    assert res.report["fusion"]["tiles"] == 1 and not res.report["fusion"]["points_streamed"]
     voxel = res.report["fusion"]["params"]["voxel_size"]
     outs = {}
     for mesh in (True, False):
         out = tmp_path / f"tiled_{mesh}"
         res = sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, out, preset="fast",
                                   progress=False, tile_size=32, mesh=mesh)
-        assert res.report["fusion"]["tiles"] > 4 and res.report["fusion"]["points_streamed"] is (not mesh)
+        assert res.report["fusion"]["tiles"] > 4 and res.report["fusion"]["points_streamed"]
         outs[mesh] = out
-    # with a mesh, the welded tiles are the one-grid cloud and mesh, byte for byte
-    for name in ("fused.ply", "mesh.ply"):
-        assert (one / name).read_bytes() == (outs[True] / name).read_bytes()
-    # streamed without a mesh: the same points (in tile order); F-score at one voxel
     a = np.asarray(o3d.io.read_point_cloud(str(one / "fused.ply")).points)
-    b = np.asarray(o3d.io.read_point_cloud(str(outs[False] / "fused.ply")).points)
-    precision = np.mean(cKDTree(a).query(b)[0] <= voxel)
-    recall = np.mean(cKDTree(b).query(a)[0] <= voxel)
-    assert 2 * precision * recall / (precision + recall) >= 0.99
-    assert len(a) == len(b) and np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
+    for mesh, out in outs.items():
+        b = np.asarray(o3d.io.read_point_cloud(str(out / "fused.ply")).points)
+        precision = np.mean(cKDTree(a).query(b)[0] <= voxel)
+        recall = np.mean(cKDTree(b).query(a)[0] <= voxel)
+        assert 2 * precision * recall / (precision + recall) >= 0.99
+        # stronger: the tiles hold exactly the one grid's points (in tile order)
+        assert len(a) == len(b) and np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
+    # and the streamed, welded mesh has exactly the one grid's triangles
+    m1 = o3d.io.read_triangle_mesh(str(one / "mesh.ply"))
+    m2 = o3d.io.read_triangle_mesh(str(outs[True] / "mesh.ply"))
+    assert len(m1.triangles) == len(m2.triangles) > 10000
+    assert np.array_equal(_faces_by_position(m1), _faces_by_position(m2))
+
+
+def test_tile_assembler_in_memory_equals_one_grid(tiny_example, tmp_path):
+    """fuse_views without a sink welds the tiles in memory: the one grid's mesh, byte for byte."""
+    import sfm_densify.fusion as F
+
+    from sfm_densify.export import mesh_ply
+
+    one = tmp_path / "one"
+    sfm_densify.densify(tiny_example.sparse_dir, tiny_example.image_dir, one, preset="fast", progress=False)
+    import json
+
+    cams = json.loads((one / "cameras.json").read_text())
+    p = json.loads((one / "report.json").read_text())["fusion"]["params"]
+    params = F.FusionParams(voxel_size=p["voxel_size"], depth_max=p["depth_max"])
+    views = [F.FusionView(n, np.array(c["K"]), np.array(c["cam_from_world"])) for n, c in cams.items()]
+    kw = dict(load_depth=lambda n: np.load(one / "depth" / f"{n}.npy"), load_color=lambda n: None,
+              neighbours={}, progress=False)
+    grid = F.fuse_views(views, params, **kw)
+    tiled = F.fuse_views(views, params, tile_voxels=32, scratch_dir=tmp_path / "scratch", workers=2, **kw)
+    assert tiled.tiles > 4 and grid.tiles == 1
+    assert mesh_ply(grid.mesh) == mesh_ply(tiled.mesh)
 
 
 def test_dask_cluster_equals_local_run(street, tmp_path):
