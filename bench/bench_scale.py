@@ -124,6 +124,8 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", default="fast,default")
     ap.add_argument("--default-max", type=int, default=1000, help="largest scene run with the default preset")
     ap.add_argument("--baseline-max", type=int, default=1000, help="largest scene run with the baseline")
+    ap.add_argument("--baseline-default-max", type=int, default=300,
+                    help="largest scene run with the baseline's default preset")
     ap.add_argument("--stage-table", action="store_true", help="also the per-stage table at 640x480 and 1024x768")
     ap.add_argument("--identity", action="store_true", help="also workers 1 vs 2 identity and 1x2 vs 2x1 threads")
     ap.add_argument("--timeout", type=float, default=3600)
@@ -161,7 +163,8 @@ def main(argv=None) -> int:
                 continue
             opts = {"mesh": False} if n == 5000 else {}
             base = None
-            if args.baseline is not None and n <= args.baseline_max:
+            limit = args.baseline_max if preset == "fast" else args.baseline_default_max
+            if args.baseline is not None and n <= limit:
                 base = launch(args.baseline, project, root / "out" / f"base_{n}_{preset}", preset, opts, args.timeout)
                 results[f"base {n} {preset}"] = base
                 rows.append(fmt_row(f"baseline {preset} {n}", base, None))

@@ -27,8 +27,9 @@ def _commands():
 def test_every_cli_option_is_one_config_field_with_the_same_default():
     fields_by_name = {f.name: (part, f) for part, f in option_fields()}
     defaults = PRESETS["default"].flat()
+    # how to run, not what to compute: --scheduler names a Dask cluster (the API's client=)
     cli_only = {"overwrite", "strict", "no_progress", "verbose", "preset", "image_dir", "scene", "example_seed",
-                "help"}
+                "help", "scheduler"}
     for cmd_name, cmd in _commands().items():
         seen = set()
         for p in cmd.params:
