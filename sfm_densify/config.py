@@ -286,7 +286,7 @@ class FusionConfig(_Section):
         0, "Edge of a spatial fusion tile (a multiple of 16). Each tile fuses only the views that reach it, "
            "so memory is bounded by the tile; tiles are cut and welded without seams, and give the same "
            "cloud and mesh as one grid. With --no-mesh a tiled run streams the points to fused.ply instead "
-           "of holding the cloud. 0: one grid when the scene needs at most 4,000 TSDF blocks of 16^3 voxels (about 480 MB "
+           "of holding the cloud. 0: one grid when the scene needs at most 6,000 TSDF blocks of 16^3 voxels (about 730 MB "
            "with the hash map's slack), else tiles of 512.", unit="voxels", minimum=0)
     preview: bool = option(
         True, "Write OUT/preview.jpg: a few views as image | depth | confidence, and the fused cloud "
@@ -346,7 +346,7 @@ class DensifyConfig(_Section):
     workers: int = option(
         0, "Worker processes for the per-view depth stage and for the tiles of a tiled fusion; each gets "
            "cores / workers threads (numba, OpenCV, onnxruntime, BLAS, Open3D). 0: one per core, or this "
-           "process alone when fewer than 16 views (2 tiles) need computing. Outputs are the same for any "
+           "process alone when fewer than 16 views (8 tiles) need computing. Outputs are the same for any "
            "value.", unit="processes", minimum=0, signature=False)
     preset: str = field(default="default", metadata={})
 

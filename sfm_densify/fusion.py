@@ -140,6 +140,31 @@ def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
     return order
 
 
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals: the area-weighted sum of the normals of the triangles at
+    each vertex, normalised (Open3D's rule), summed in triangle order so that the result
+    does not depend on thread counts (Open3D's own differs between 1 and 2 threads)."""
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    out = np.zeros_like(v)
+    if not len(t):
+        return out
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    idx = t.reshape(-1)
+    for k in range(3):
+        out[:, k] = np.bincount(idx, weights=np.repeat(n[:, k], 3), minlength=len(v))
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+
+
+def set_vertex_normals(mesh) -> None:
+    """Give a legacy mesh the :func:`vertex_normals` of its triangles (in place)."""
+    import open3d as o3d
+
+    mesh.vertex_normals = o3d.utility.Vector3dVector(vertex_normals(np.asarray(mesh.vertices),
+                                                                    np.asarray(mesh.triangles)))
+
+
 def canonical_mesh(mesh):
     """The same mesh with vertices and triangles in a fixed order.
 
@@ -353,7 +378,7 @@ class TSDFFusion:
         mesh = canonical_mesh(self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy())
         if len(mesh.vertices) == 0:
             logger.info("no surface has a TSDF weight above %.3g: the mesh (of this grid or tile) is empty", wt)
-        mesh.compute_vertex_normals()
+        set_vertex_normals(mesh)
         return mesh
 
     def point_cloud(self, weight_threshold: Optional[float] = None, mesh=None):
@@ -640,6 +665,8 @@ BLOCK_SLACK = 1.5
 TILE_MARGIN_BLOCKS = 1
 #: tile edge (voxels) when the scene needs more than ``max_blocks`` blocks
 AUTO_TILE_VOXELS = 512
+#: with ``workers=0``, fewer tiles than this are fused in the calling process
+AUTO_MIN_TILES = 8
 _KEY_BIAS = 1 << 20
 
 
@@ -841,7 +868,7 @@ def assemble_in_memory(parts: list):
     if all(c is not None for c in cs):
         mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(cs))
     mesh = canonical_mesh(mesh)
-    mesh.compute_vertex_normals()
+    set_vertex_normals(mesh)
     return mesh
 
 
@@ -892,7 +919,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                angle_centers: Optional[dict[str, np.ndarray]] = None,
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
-               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 4000,
+               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 6000,
                scratch_dir: Optional[Path] = None,
                tile_sink: Optional[TileAssembler] = None, with_faces: bool = True,
                workers: int = 1, client=None) -> FusionOutcome:
@@ -926,8 +953,9 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         (streamed to files by the caller) instead of building the mesh and cloud in
         memory; the outcome's mesh and point_cloud are then None.
     with_faces : with ``tile_sink``, False sends the tiles' vertices only (no mesh).
-    workers : worker processes for the tiles (0: one per core when there are 2 tiles or
-        more; the tiles then need ``scratch_dir``); the result is the same for any value.
+    workers : worker processes for the tiles (0: one per core when there are
+        :data:`AUTO_MIN_TILES` tiles or more; the tiles then need ``scratch_dir``); the
+        result is the same for any value.
     client : a ``distributed.Client``: with tiles, each tile is a Dask task
         (``scratch_dir`` must then be on storage its workers see). The result is the
         same as here.
@@ -1002,7 +1030,9 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
 
         from .parallel import run_ordered, thread_plan
 
-        n_workers, threads = thread_plan(workers, len(tiles), auto_min_jobs=2) if tiled else (1, None)
+        # starting a worker costs about 2 s (imports, numba caches): worth it for many tiles only
+        n_workers, threads = (thread_plan(workers, len(tiles), auto_min_jobs=AUTO_MIN_TILES) if tiled
+                              else (1, None))
         if scratch.folder is None:
             n_workers = 1
         runner = run_ordered(fuse_tile, tasks(), setup=functools.partial(_TileContext, params, device, scratch),

@@ -814,7 +814,7 @@ def fuse_stage(config: Optional[DensifyConfig], out_dir: Path | str, *, image_di
 
 
 #: points the preview draws of a streamed cloud (an evenly spaced subset)
-PREVIEW_POINTS = 1_000_000
+PREVIEW_POINTS = 300_000
 
 
 def _read_cloud(ply: Path):

@@ -546,6 +546,23 @@ def test_kill_9_then_resume_gives_the_clean_result(slow_project, clean_run, tmp_
     assert not list(out.rglob(".sfmd-tmp.*"))
 
 
+def test_kill_9_with_worker_processes_then_resume(slow_project, clean_run, tmp_path):
+    """Killed while 2 worker processes compute views: the resumed run (in one process) gives
+    the clean result; nothing a worker held is trusted, because only the coordinator writes."""
+    out = tmp_path / "out"
+    args = [*CLI, "run", slow_project.sparse_dir, slow_project.image_dir, out, "--no-progress"]
+    proc = subprocess.Popen(args + ["--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ok = _wait_for(lambda: len(list((out / "depth").glob("*.npy"))) >= 2 if (out / "depth").exists() else False)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ok, "the run finished before it could be interrupted"
+    r = subprocess.run(args + ["--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert " resumed)" in r.stdout and "(0 skipped, 0 resumed)" not in r.stdout
+    assert _outputs(out) == clean_run
+    assert not list(out.rglob(".sfmd-tmp.*"))
+
+
 def test_sigterm_stops_cleanly_with_143_and_resumes(slow_project, clean_run, tmp_path):
     out = tmp_path / "out"
     args = [*CLI, "run", slow_project.sparse_dir, slow_project.image_dir, out, "--no-progress"]
