@@ -329,8 +329,8 @@ class PlyStreamWriter:
 def read_ply_vertices(path: Path | str, max_points: Optional[int] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """(N, 3) float64 points and (N, 3) float64 colours in [0, 1] (or None) of a binary
     little-endian PLY as :func:`encode_ply` and :class:`PlyStreamWriter` write them, read
-    through a memory map: with ``max_points``, an evenly spaced subset, so that a cloud
-    larger than memory can be previewed."""
+    in 64 MB chunks: with ``max_points``, an evenly spaced subset, so that a cloud larger
+    than memory can be previewed."""
     types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4"}
     with open(path, "rb") as fh:
         header = b""
@@ -349,9 +349,17 @@ def read_ply_vertices(path: Path | str, max_points: Optional[int] = None) -> tup
             fields.append((parts[2], types[parts[1]]))
         elif parts[:1] == ["format"] and parts[1] != "binary_little_endian":
             raise ValueError(f"{path}: only binary little-endian PLY is read here")
-    rec = np.memmap(path, dtype=np.dtype(fields), mode="r", offset=len(header), shape=(count,))
+    dtype = np.dtype(fields)
     step = max(1, int(np.ceil(count / max_points))) if max_points else 1
-    sub = np.array(rec[::step])
+    # read in chunks (a memory map would count every page it touches as resident)
+    chunk = max(step, (64 << 20) // dtype.itemsize // step * step)
+    parts = []
+    with open(path, "rb") as fh:
+        fh.seek(len(header))
+        for start in range(0, count, chunk):
+            block = np.fromfile(fh, dtype=dtype, count=min(chunk, count - start))
+            parts.append(block[::step].copy())
+    sub = np.concatenate(parts) if parts else np.zeros(0, dtype)
     points = np.stack([sub["x"], sub["y"], sub["z"]], 1).astype(np.float64)
     colors = None
     if "red" in sub.dtype.names:

@@ -167,6 +167,27 @@ class _Pool:
             ex.shutdown(wait=True, cancel_futures=True)
 
 
+class _Window:
+    """The stream of items with at most ``size`` submitted jobs in flight, in order:
+    ``pending`` holds ``[payload, future or None]`` (None for a pass-through item)."""
+
+    def __init__(self, items: Iterable[tuple[bool, Any]], submit: Callable[[Any], Any], size: int):
+        self.it, self.submit, self.size = iter(items), submit, size
+        self.pending: deque = deque()
+        self.exhausted = False
+
+    def next(self) -> Optional[list]:
+        """The oldest entry after topping up the jobs in flight; None at the end."""
+        while not self.exhausted and sum(1 for _, f in self.pending if f is not None) < self.size:
+            try:
+                is_job, payload = next(self.it)
+            except StopIteration:
+                self.exhausted = True
+                break
+            self.pending.append([payload, self.submit(payload) if is_job else None])
+        return self.pending.popleft() if self.pending else None
+
+
 _DASK_CONTEXTS: dict = {}
 
 
@@ -202,23 +223,11 @@ def _run_ordered_dask(client, fn, items, setup, window):
     token = uuid.uuid4().hex
     setup_future = client.scatter(setup, broadcast=True)
     slots = sum(client.nthreads().values()) or 1
-    window = window or 2 * slots
-    pending: deque = deque()
-    it = iter(items)
-    exhausted = False
+    stream = _Window(items, lambda job: client.submit(_run_on_dask, setup_future, token, fn, job, pure=False),
+                     window or 2 * slots)
     try:
-        while pending or not exhausted:
-            while not exhausted and sum(1 for _, f in pending if f is not None) < window:
-                try:
-                    is_job, payload = next(it)
-                except StopIteration:
-                    exhausted = True
-                    break
-                fut = client.submit(_run_on_dask, setup_future, token, fn, payload, pure=False) if is_job else None
-                pending.append((payload, fut))
-            if not pending:
-                break
-            payload, fut = pending.popleft()
+        while (entry := stream.next()) is not None:
+            payload, fut = entry
             if fut is None:
                 yield payload, None
                 continue
@@ -229,7 +238,7 @@ def _run_ordered_dask(client, fn, items, setup, window):
                 out = JobFailed(f"its Dask workers died running it ({exc})")
             yield payload, out
     finally:
-        for _, f in pending:
+        for _, f in stream.pending:
             if f is not None:
                 f.cancel()
 
@@ -272,21 +281,10 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
     threads = threads or max(1, cpu_count() // workers)
     window = window or 2 * workers
     pool = _Pool(setup, workers, threads)
-    pending: deque = deque()  # [payload, future or None]
+    stream = _Window(items, lambda job: pool.executor.submit(_run_in_worker, fn, job), window or 2 * workers)
     try:
-        it = iter(items)
-        exhausted = False
-        while pending or not exhausted:
-            while not exhausted and sum(1 for _, f in pending if f is not None) < window:
-                try:
-                    is_job, payload = next(it)
-                except StopIteration:
-                    exhausted = True
-                    break
-                pending.append([payload, pool.executor.submit(_run_in_worker, fn, payload) if is_job else None])
-            if not pending:
-                break
-            payload, fut = pending.popleft()
+        while (entry := stream.next()) is not None:
+            payload, fut = entry
             if fut is None:
                 yield payload, None
                 continue
@@ -295,6 +293,7 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
             except BrokenProcessPool:
                 # which job killed the pool is unknown: every unfinished one runs again alone
                 logger.warning("a worker process died; rerunning the views it may have held one by one")
+                pending = stream.pending
                 redo = [payload] + [p for p, f in pending if f is not None and not _finished_ok(f)]
                 done = {id(p): f.result() for p, f in pending if f is not None and _finished_ok(f)}
                 results = {id(p): pool.alone(fn, p) for p in redo}
