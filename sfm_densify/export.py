@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 
@@ -326,11 +326,15 @@ class PlyStreamWriter:
             path.unlink(missing_ok=True)
 
 
-def read_ply_vertices(path: Path | str, max_points: Optional[int] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
+def read_ply_vertices(path: Path | str, max_points: Optional[int] = None,
+                      keep: Optional[Callable[[np.ndarray], np.ndarray]] = None
+                      ) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """(N, 3) float64 points and (N, 3) float64 colours in [0, 1] (or None) of a binary
     little-endian PLY as :func:`encode_ply` and :class:`PlyStreamWriter` write them, read
     in 64 MB chunks: with ``max_points``, an evenly spaced subset, so that a cloud larger
-    than memory can be previewed."""
+    than memory can be previewed. ``keep``: ``(N, 3) points -> (N,) bool``, applied to
+    every chunk first (e.g. the points a preview camera sees); the subset is then taken
+    of the kept points."""
     types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4"}
     with open(path, "rb") as fh:
         header = b""
@@ -350,16 +354,23 @@ def read_ply_vertices(path: Path | str, max_points: Optional[int] = None) -> tup
         elif parts[:1] == ["format"] and parts[1] != "binary_little_endian":
             raise ValueError(f"{path}: only binary little-endian PLY is read here")
     dtype = np.dtype(fields)
-    step = max(1, int(np.ceil(count / max_points))) if max_points else 1
+    step = max(1, int(np.ceil(count / max_points))) if max_points and keep is None else 1
     # read in chunks (a memory map would count every page it touches as resident)
     chunk = max(step, (64 << 20) // dtype.itemsize // step * step)
-    parts = []
+    parts, thin = [], 1
     with open(path, "rb") as fh:
         fh.seek(len(header))
         for start in range(0, count, chunk):
             block = np.fromfile(fh, dtype=dtype, count=min(chunk, count - start))
+            if keep is not None:
+                block = block[keep(np.stack([block["x"], block["y"], block["z"]], 1).astype(np.float64))][::thin]
+                if max_points and sum(len(p) for p in parts) + len(block) > 4 * max_points:
+                    # bound memory: thin what is held so far, and what comes, by 2
+                    parts, block, thin = [np.concatenate(parts + [block])[::2]], block[:0], 2 * thin
             parts.append(block[::step].copy())
     sub = np.concatenate(parts) if parts else np.zeros(0, dtype)
+    if max_points and len(sub) > max_points:
+        sub = sub[:: int(np.ceil(len(sub) / max_points))]
     points = np.stack([sub["x"], sub["y"], sub["z"]], 1).astype(np.float64)
     colors = None
     if "red" in sub.dtype.names:

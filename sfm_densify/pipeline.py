@@ -980,7 +980,16 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
 
         t0 = time.perf_counter()
         if streamed:
-            points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS)
+            from .preview import cloud_views, in_view
+
+            # only the points the preview's two cameras can see, of a cloud too big to hold
+            cams = [views[n] for n in cloud_views(names)]
+
+            def seen(p: np.ndarray) -> np.ndarray:
+                return np.any([in_view(p, c.K, c.cam_from_world, c.height, c.width, params.depth_max)
+                               for c in cams], axis=0)
+
+            points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS, keep=seen)
         else:
             pcd = outcome.point_cloud
             points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)

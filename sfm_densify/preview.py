@@ -123,6 +123,26 @@ def sample_views(names: Sequence[str], count: int = 4) -> list[str]:
     return [names[i] for i in idx]
 
 
+def cloud_views(names: Sequence[str], views: int = 4) -> list[str]:
+    """The two views whose cameras render the fused cloud in the preview (of the
+    ``views`` rows that :func:`sample_views` picks: the first and the middle one)."""
+    picked = sample_views(names, views)
+    return [picked[0], picked[len(picked) // 2]]
+
+
+def in_view(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int,
+            depth_max: float = np.inf) -> np.ndarray:
+    """(N,) bool: the (N, 3) world points in front of the camera, inside its image and
+    nearer than ``depth_max``."""
+    P = np.asarray(cam_from_world, np.float64)
+    X = points @ P[:, :3].T + P[:, 3]
+    z = X[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * X[:, 0] / z + K[0, 2]
+        v = K[1, 1] * X[:, 1] / z + K[1, 2]
+    return (z > 0) & (z < depth_max) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
 def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4, tile_height: int = 180,
                   points: Optional[np.ndarray] = None, colors: Optional[np.ndarray] = None):
     """Write ``OUT/preview.jpg`` from a finished run's files; returns its path (None when
@@ -155,6 +175,7 @@ def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4,
         run = ws.read_json(RUN_FILE, {}) or {}
         image_dir = (run.get("inputs") or {}).get("image_dir") if isinstance(run.get("inputs"), dict) else None
     rows, picked = [], sample_views(names, views)
+    render_names = cloud_views(names, views)
     for name in picked:
         view = view_from_record(name, cameras[name])
         depth = np.load(ws.depth_paths(name)[0])
@@ -175,7 +196,7 @@ def write_preview(out_dir, image_dir=None, *, rel_error_of=None, views: int = 4,
     if points is not None:
         pts, cols = points, colors
         renders = []
-        for name in (picked[0], picked[len(picked) // 2]):
+        for name in render_names:
             v = view_from_record(name, cameras[name])
             renders.append(render_points(pts, cols, v.K, np.asarray(v.cam_from_world), v.height, v.width))
         rows.append(renders)

@@ -177,3 +177,25 @@ def test_dask_cluster_equals_local_run(street, tmp_path):
     assert res.report["fusion"]["tiles"] > 1
     a, b = digests(local), digests(tmp_path / "dask")
     assert len(a) > 20 and a == b
+
+
+def test_streamed_cloud_reads_back_in_chunks(tmp_path):
+    """The preview's reader of a streamed cloud: every k-th point, or only the points a
+    camera sees, whatever the chunking; values as written."""
+    from sfm_densify.export import PlyStreamWriter, read_ply_vertices
+
+    rng = np.random.default_rng(0)
+    v, c = rng.random((50_001, 3)), rng.random((50_001, 3))
+    w = PlyStreamWriter(tmp_path / "fused.ply", origin=(1.0, 2.0, 3.0))
+    for part in np.array_split(np.arange(len(v)), 7):
+        w.add_vertices(v[part], v[part], c[part])
+    staged = w.finish()
+    staged[tmp_path / "fused.ply"].rename(tmp_path / "fused.ply")
+    assert not list(tmp_path.glob("*.vertices")) and not list(tmp_path.glob("*.faces"))
+    full, colors = read_ply_vertices(tmp_path / "fused.ply")
+    assert np.allclose(full, (v + [1, 2, 3]).astype(np.float32), atol=1e-6)
+    assert np.allclose(colors, np.round(c * 255) / 255)
+    sub, _ = read_ply_vertices(tmp_path / "fused.ply", max_points=1000)
+    assert len(sub) <= 1000 and np.array_equal(sub, full[:: int(np.ceil(len(v) / 1000))])
+    seen, _ = read_ply_vertices(tmp_path / "fused.ply", max_points=10_000, keep=lambda p: p[:, 0] < 1.25)
+    assert 0 < len(seen) <= 10_000 and np.all(seen[:, 0] < 1.25)
