@@ -13,6 +13,7 @@ at integers.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import time
@@ -709,8 +710,11 @@ class _Scratch:
     a folder (for scenes whose maps do not fit)."""
 
     def __init__(self, folder: Optional[Path]):
+        import shutil
+
         self.folder, self.items = (Path(folder) if folder is not None else None), {}
         if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)  # a killed run's maps are not this run's
             self.folder.mkdir(parents=True, exist_ok=True)
 
     def put(self, key: str, array: Optional[np.ndarray]) -> None:
@@ -1035,25 +1039,28 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                               else (1, None))
         if scratch.folder is None:
             n_workers = 1
-        runner = run_ordered(fuse_tile, tasks(), setup=functools.partial(_TileContext, params, device, scratch),
-                             workers=n_workers, threads=threads, client=client if tiled else None)
+        runner = contextlib.closing(run_ordered(fuse_tile, tasks(),
+                                                setup=functools.partial(_TileContext, params, device, scratch),
+                                                workers=n_workers, threads=threads,
+                                                client=client if tiled else None))
         from .errors import DensifyError
         from .parallel import JobFailed
 
-        for task, result in tqdm(runner, total=len(tiles), desc="fusion", unit="tile",
-                                 disable=not progress or len(tiles) == 1):
-            if isinstance(result, JobFailed):
-                raise DensifyError(f"fusion tile {tuple(task.tile.tolist())} ({len(task.views)} views) failed: "
-                                   f"{result.reason}")
-            out, seconds = result
-            t_integrate += seconds["integrate"]
-            t_extract += seconds["extract"]
-            if mode == "mesh":
-                parts = out
-            elif tile_sink is not None:
-                tile_sink.add(out)
-            else:
-                parts.append(out)
+        with runner as results:  # the workers stop before the scratch folder goes
+            for task, result in tqdm(results, total=len(tiles), desc="fusion", unit="tile",
+                                     disable=not progress or len(tiles) == 1):
+                if isinstance(result, JobFailed):
+                    raise DensifyError(f"fusion tile {tuple(task.tile.tolist())} ({len(task.views)} views) failed: "
+                                       f"{result.reason}")
+                out, seconds = result
+                t_integrate += seconds["integrate"]
+                t_extract += seconds["extract"]
+                if mode == "mesh":
+                    parts = out
+                elif tile_sink is not None:
+                    tile_sink.add(out)
+                else:
+                    parts.append(out)
         t2 = time.perf_counter()
         if tile_sink is not None and tiled:
             tile_sink.finish()

@@ -176,6 +176,8 @@ def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optiona
     a, b, pt = tracks.pairs()
     keep = np.isin(a, np.fromiter(wanted, np.int64)) & np.isin(b, np.fromiter(cand, np.int64))
     a, b, pt = a[keep], b[keep], pt[keep]
+    if not len(a):  # no view shares a point with a candidate
+        return out
     rows = np.full(max(everyone) + 1, -1, np.int64)
     rows[everyone] = np.arange(len(everyone))
     centers = np.array([camera_center(np.asarray(rec.images[i].cam_from_world().matrix())) for i in everyone])

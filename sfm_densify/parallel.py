@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -84,10 +85,15 @@ _WORKER_STATE: dict = {}
 
 def _init_worker(setup: Callable[[], Any], threads: int) -> None:
     limit_threads(threads)
-    _WORKER_STATE["context"] = setup()
+    try:
+        _WORKER_STATE["context"] = setup()
+    except Exception as exc:  # noqa: BLE001 - raised from the first job, as with one process
+        _WORKER_STATE["setup_error"] = exc
 
 
 def _run_in_worker(fn: Callable, job: Any) -> Any:
+    if "setup_error" in _WORKER_STATE:
+        raise _WORKER_STATE["setup_error"]
     return fn(_WORKER_STATE["context"], job)
 
 
@@ -135,7 +141,11 @@ class _Pool:
         self._saved = {k: os.environ.get(k) for k in THREAD_ENV}
         os.environ.update({k: str(threads) for k in THREAD_ENV})
         self._main = _hide_main()
-        self.executor = self._start()
+        try:
+            self.executor = self._start()
+        except BaseException:
+            self._restore()
+            raise
 
     def _start(self, workers: Optional[int] = None) -> ProcessPoolExecutor:
         setup, n, threads = self.args
@@ -143,7 +153,12 @@ class _Pool:
                                    initializer=_init_worker, initargs=(setup, threads))
 
     def close(self) -> None:
-        self.executor.shutdown(wait=True, cancel_futures=True)
+        try:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+        finally:
+            self._restore()
+
+    def _restore(self) -> None:
         _restore_main(self._main)
         for k, v in self._saved.items():
             if v is None:
@@ -191,13 +206,23 @@ class _Window:
 _DASK_CONTEXTS: dict = {}
 
 
+_DASK_LOCK = threading.Lock()
+
+
 def _run_on_dask(setup: Callable[[], Any], token: str, fn: Callable, job: Any) -> Any:
-    """A Dask task: the job, with its worker process's context built once per run."""
-    ctx = _DASK_CONTEXTS.get(token)
-    if ctx is None:
-        _DASK_CONTEXTS.clear()  # one run's stages at a time
-        ctx = _DASK_CONTEXTS[token] = setup()
-    return fn(ctx, job)
+    """A Dask task: the job, with its worker process's context built once per run.
+
+    Tasks of one worker process run one at a time (the stages' caches and numba's
+    threading layer are not thread-safe): start workers with ``--nthreads 1`` and as
+    many ``--nworkers`` as cores.
+    """
+    with _DASK_LOCK:
+        ctx = _DASK_CONTEXTS.get(token)
+        if ctx is None:
+            _DASK_CONTEXTS.clear()  # one run's stages at a time
+            limit_threads(1)
+            ctx = _DASK_CONTEXTS[token] = setup()
+        return fn(ctx, job)
 
 
 def dask_client(scheduler: str):

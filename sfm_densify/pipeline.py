@@ -558,7 +558,9 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     if client is not None:
         if not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str)):
             raise ConfigError("a Dask client needs the prior and refiner given by name or file path, not as objects")
-        setup = functools.partial(_DepthContext, cfg, image_dir.resolve(), mv.views if mv is not None else {},
+        # workers may start elsewhere: every path they read is absolute
+        wcfg = cfg if dcfg.mask_dir is None else cfg.with_options(mask_dir=str(Path(dcfg.mask_dir).resolve()))
+        setup = functools.partial(_DepthContext, wcfg, image_dir.resolve(), mv.views if mv is not None else {},
                                   depth_unit, scale, None)
     for payload, out in run_ordered(_compute_view, jobs, setup=setup, workers=workers, threads=threads,
                                     client=client):
@@ -825,8 +827,6 @@ def _read_cloud(ply: Path):
 
 
 def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, client=None) -> FuseStageResult:
-    import json
-
     fcfg = cfg.fusion
     cameras = ws.read_json(CAMERAS_FILE)
     if not cameras:
@@ -937,6 +937,20 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
     staged_files = writer.finish() if streamed else {}
     if not streamed:
         writer.discard()
+    try:
+        return _finish_fusion(cfg, ws, outcome, params, source, origin, k, rule, names, views, neighbours,
+                              load_depth, load_color, image_dir, staged_files, streamed, writer, stats_file)
+    finally:
+        for tmp in staged_files.values():  # renamed by the commit; left only by an error before it
+            tmp.unlink(missing_ok=True)
+
+
+def _finish_fusion(cfg, ws, outcome, params, source, origin, k, rule, names, views, neighbours, load_depth,
+                   load_color, image_dir, staged_files, streamed, writer, stats_file) -> FuseStageResult:
+    """The fusion stage's summary, final files (one commit), preview and exports."""
+    import json
+
+    fcfg = cfg.fusion
     if np.any(origin) and not streamed:
         shift_geometry(outcome.point_cloud, outcome.mesh, origin)
     t0 = time.perf_counter()

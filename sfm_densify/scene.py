@@ -421,8 +421,9 @@ class TrackTable:
         return TrackTable(self.point_ids, self.xyz, self.obs_point[keep], self.obs_image[keep], start)
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every ordered pair of distinct images observing the same point:
-        (image a, image b, point index), each (Q,) int64."""
+        """Every ordered pair of distinct observations of the same point: (image a, image b,
+        point index), each (Q,) int64. Call on :meth:`unique` for pairs of distinct images
+        (an image that observes a point twice would otherwise pair with itself)."""
         lengths = np.diff(self.point_start)
         per_obs = lengths[self.obs_point]
         first = np.repeat(np.arange(len(self.obs_image)), per_obs)

@@ -199,3 +199,26 @@ def test_streamed_cloud_reads_back_in_chunks(tmp_path):
     assert len(sub) <= 1000 and np.array_equal(sub, full[:: int(np.ceil(len(v) / 1000))])
     seen, _ = read_ply_vertices(tmp_path / "fused.ply", max_points=10_000, keep=lambda p: p[:, 0] < 1.25)
     assert 0 < len(seen) <= 10_000 and np.all(seen[:, 0] < 1.25)
+
+
+def test_a_failing_worker_setup_is_an_error_not_skipped_views():
+    import os
+
+    import __main__
+
+    before = (os.environ.get("OMP_NUM_THREADS"), getattr(__main__, "__file__", None))
+    runner = run_ordered(hw.double_or_die, [(True, 1), (True, 2)], setup=hw.failing_setup, workers=2, threads=1)
+    with pytest.raises(RuntimeError, match="cannot load the model"):
+        list(runner)
+    runner.close()
+    # the thread variables and the caller's __main__ are as they were
+    assert (os.environ.get("OMP_NUM_THREADS"), getattr(__main__, "__file__", None)) == before
+
+
+def test_sources_of_views_that_share_no_point(street):
+    from sfm_densify.multiview import select_sources
+
+    rec = pycolmap.Reconstruction(str(street / "sparse" / "0"))
+    first, last = min(rec.images), max(rec.images)  # 12 views apart: no shared point
+    assert select_sources(rec, [first], 4, candidates=[last]) == {first: []}
+    assert select_sources(rec, [first], 4, candidates=[first]) == {first: []}

@@ -20,3 +20,8 @@ def thread_counts(ctx, job):
     import numba
 
     return numba.get_num_threads(), cv2.getNumThreads(), os.environ.get("OMP_NUM_THREADS")
+
+
+def failing_setup():
+    """A worker setup that fails (as a model that cannot load would)."""
+    raise RuntimeError("cannot load the model")
