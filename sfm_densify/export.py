@@ -191,34 +191,59 @@ def encode_ply(vertices: np.ndarray, *, normals: Optional[np.ndarray] = None,
     """
     v64 = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     # float32 keeps ~7 digits: coordinates far from the origin (georeferenced) go out as double
-    far = len(v64) and np.abs(v64).max() >= FLOAT64_FROM
-    v = v64.astype("<f8") if far else v64.astype("<f4")
-    fields = [("x", v.dtype.str), ("y", v.dtype.str), ("z", v.dtype.str)]
-    cols = [v]
-    if normals is not None and len(normals) == len(v):
+    far = bool(len(v64) and np.abs(v64).max() >= FLOAT64_FROM)
+    rec = _vertex_records(v64, normals if normals is not None and len(normals) == len(v64) else None,
+                          colors if colors is not None and len(colors) == len(v64) else None, far)
+    if triangles is None:
+        return _ply_header(rec.dtype, len(rec)) + rec.tobytes()
+    faces = _face_records(triangles)
+    return _ply_header(rec.dtype, len(rec), len(faces)) + rec.tobytes() + faces.tobytes()
+
+
+#: PLY property types of the numpy dtypes written here
+_PLY_TYPES = {"<f4": "float", "<f8": "double", "|u1": "uchar", "<i4": "int"}
+
+
+def _vertex_dtype(normals: bool, colors: bool, double: bool) -> np.dtype:
+    f = "<f8" if double else "<f4"
+    fields = [("x", f), ("y", f), ("z", f)]
+    if normals:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-        cols.append(np.asarray(normals, dtype="<f4").reshape(-1, 3))
-    rec = np.zeros(len(v), dtype=fields + ([("red", "u1"), ("green", "u1"), ("blue", "u1")]
-                                         if colors is not None and len(colors) == len(v) else []))
-    flat = np.concatenate(cols, axis=1) if cols else np.zeros((len(v), 0))
-    for i, (name, _) in enumerate(fields):
-        rec[name] = flat[:, i]
-    if colors is not None and len(colors) == len(v):
+    if colors:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    return np.dtype(fields)
+
+
+def _vertex_records(xyz: np.ndarray, normals: Optional[np.ndarray], colors: Optional[np.ndarray], double: bool,
+                    dtype: Optional[np.dtype] = None) -> np.ndarray:
+    """PLY vertex records: (N, 3) positions, optional (N, 3) normals and colours in [0, 1]
+    (uint8 RGB), in ``dtype`` (default: the fields the arguments hold)."""
+    dtype = dtype or _vertex_dtype(normals is not None, colors is not None, double)
+    rec = np.zeros(len(xyz), dtype=dtype)
+    rec["x"], rec["y"], rec["z"] = np.asarray(xyz, np.float64).reshape(-1, 3).T
+    if "nx" in dtype.names and normals is not None:
+        rec["nx"], rec["ny"], rec["nz"] = np.asarray(normals, np.float64).reshape(-1, 3).T
+    if "red" in dtype.names and colors is not None:
         c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
         rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    ply_type = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
-    header += [f"property {ply_type[t]} {n}" for n, t in rec.dtype.descr]
-    body = rec.tobytes()
-    if triangles is not None:
-        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        header += [f"element face {len(t)}", "property list uchar int vertex_indices"]
-        faces = np.zeros(len(t), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-        faces["n"] = 3
-        faces["i"] = t
-        body += faces.tobytes()
+    return rec
+
+
+def _face_records(triangles: np.ndarray) -> np.ndarray:
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    faces = np.zeros(len(t), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    faces["n"] = 3
+    faces["i"] = t
+    return faces
+
+
+def _ply_header(vertex_dtype: np.dtype, n_vertices: int, n_faces: Optional[int] = None) -> bytes:
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n_vertices}"]
+    header += [f"property {_PLY_TYPES[t]} {n}" for n, t in vertex_dtype.descr]
+    if n_faces is not None:
+        header += [f"element face {n_faces}", "property list uchar int vertex_indices"]
     header.append("end_header")
-    return ("\n".join(header) + "\n").encode("ascii") + body
+    return ("\n".join(header) + "\n").encode("ascii")
 
 
 class PlyStreamWriter:
@@ -253,44 +278,22 @@ class PlyStreamWriter:
 
     def add_vertices(self, points: np.ndarray, normals: Optional[np.ndarray], colors: Optional[np.ndarray]) -> None:
         """Append (N, 3) points (fusion frame) with (N, 3) normals and colours in [0, 1] (or None)."""
-        f = "<f8" if self.double else "<f4"
-        if self._dtype is None:
-            fields = [("x", f), ("y", f), ("z", f)]
-            if normals is not None:
-                fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-            if colors is not None:
-                fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-            self._dtype = np.dtype(fields)
-        rec = np.zeros(len(points), dtype=self._dtype)
+        if self._dtype is None:  # the first piece fixes the layout
+            self._dtype = _vertex_dtype(normals is not None, colors is not None, self.double)
         xyz = np.asarray(points, np.float64).reshape(-1, 3) + self.origin
-        rec["x"], rec["y"], rec["z"] = xyz.T
-        if "nx" in self._dtype.names and normals is not None:
-            rec["nx"], rec["ny"], rec["nz"] = np.asarray(normals, np.float64).reshape(-1, 3).T
-        if "red" in self._dtype.names and colors is not None:
-            c = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
-            rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
-        self._files["vertices"][1].write(rec.tobytes())
+        self._files["vertices"][1].write(_vertex_records(xyz, normals, colors, self.double, self._dtype).tobytes())
         self.n_vertices += len(points)
 
     def add_faces(self, faces: np.ndarray) -> None:
         """Append (F, 3) triangles (global vertex indices)."""
         if self.mesh_path is None:
             raise ValueError("this writer has no mesh file")
-        rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-        rec["n"] = 3
-        rec["i"] = faces
-        self._files["faces"][1].write(rec.tobytes())
+        self._files["faces"][1].write(_face_records(faces).tobytes())
         self.n_faces += len(faces)
 
     def _header(self, faces: bool) -> bytes:
-        dtype = self._dtype or np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-        ply_type = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
-        header = ["ply", "format binary_little_endian 1.0", f"element vertex {self.n_vertices}"]
-        header += [f"property {ply_type[t]} {n}" for n, t in dtype.descr]
-        if faces:
-            header += [f"element face {self.n_faces}", "property list uchar int vertex_indices"]
-        header.append("end_header")
-        return ("\n".join(header) + "\n").encode("ascii")
+        return _ply_header(self._dtype or _vertex_dtype(False, False, self.double), self.n_vertices,
+                           self.n_faces if faces else None)
 
     def finish(self) -> dict[Path, Path]:
         """final path -> a complete temporary file beside it (flushed); the record files are removed."""
@@ -335,7 +338,7 @@ def read_ply_vertices(path: Path | str, max_points: Optional[int] = None,
     than memory can be previewed. ``keep``: ``(N, 3) points -> (N,) bool``, applied to
     every chunk first (e.g. the points a preview camera sees); the subset is then taken
     of the kept points."""
-    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4"}
+    types = {name: t for t, name in _PLY_TYPES.items()}
     with open(path, "rb") as fh:
         header = b""
         while not header.endswith(b"end_header\n"):

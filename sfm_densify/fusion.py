@@ -16,9 +16,10 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import shutil
 import time
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
@@ -26,6 +27,8 @@ import numpy as np
 import numba as nb
 
 from .config import FusionConfig
+from .errors import DensifyError
+from .parallel import JobFailed, run_ordered, thread_plan
 
 logger = logging.getLogger(__name__)
 
@@ -710,8 +713,6 @@ class _Scratch:
     a folder (for scenes whose maps do not fit)."""
 
     def __init__(self, folder: Optional[Path]):
-        import shutil
-
         self.folder, self.items = (Path(folder) if folder is not None else None), {}
         if self.folder is not None:
             shutil.rmtree(self.folder, ignore_errors=True)  # a killed run's maps are not this run's
@@ -734,8 +735,6 @@ class _Scratch:
     def close(self) -> None:
         self.items.clear()
         if self.folder is not None:
-            import shutil
-
             shutil.rmtree(self.folder, ignore_errors=True)
 
 
@@ -859,8 +858,8 @@ def assemble_in_memory(parts: list):
     """A legacy mesh (canonical order, vertex normals recomputed) from tile parts."""
     import open3d as o3d
 
-    vs, ns, cs, fs = [], [], [], []
-    asm = TileAssembler(lambda v, n, c: (vs.append(v), ns.append(n), cs.append(c)), fs.append)
+    vs, cs, fs = [], [], []  # the normals are recomputed over the welded mesh
+    asm = TileAssembler(lambda v, n, c: (vs.append(v), cs.append(c)), fs.append)
     for p in parts:
         asm.add(p)
     asm.finish()
@@ -1015,7 +1014,6 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
             members[(0, 0, 0)] = list(range(len(views)))
         logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
-        keys_blocks = _key_blocks(all_keys)
         mode = "mesh" if not tiled else "part" if (tile_sink is None or with_faces) else "points"
 
         def tasks():
@@ -1028,11 +1026,10 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                             blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
                         kept.append(blocks)
                     entries.append((i, views[i].K, views[i].cam_from_world, kept[0], kept[1]))
-                n_blocks = int(_in_tile(keys_blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS).sum()) if tiled \
-                    else len(all_keys)
+                # the tile's blocks are those its views' blocks, cut to the tile, make up
+                n_blocks = len(np.unique(np.concatenate(
+                    [_block_keys(b) for e in entries for b in e[3:] if b is not None] or [np.zeros(0, np.int64)])))
                 yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode)
-
-        from .parallel import run_ordered, thread_plan
 
         # starting a worker costs about 2 s (imports, numba caches): worth it for many tiles only
         n_workers, threads = (thread_plan(workers, len(tiles), auto_min_jobs=AUTO_MIN_TILES) if tiled
@@ -1043,9 +1040,6 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                                                 setup=functools.partial(_TileContext, params, device, scratch),
                                                 workers=n_workers, threads=threads,
                                                 client=client if tiled else None))
-        from .errors import DensifyError
-        from .parallel import JobFailed
-
         with runner as results:  # the workers stop before the scratch folder goes
             for task, result in tqdm(results, total=len(tiles), desc="fusion", unit="tile",
                                      disable=not progress or len(tiles) == 1):

@@ -202,10 +202,15 @@ class _Window:
             self.pending.append([payload, self.submit(payload) if is_job else None])
         return self.pending.popleft() if self.pending else None
 
+    def results(self, resolve: Callable[[Any, Any], Any]) -> Iterator[tuple[Any, Any]]:
+        """``(payload, resolve(payload, future))`` per job, ``(payload, None)`` per
+        pass-through item, in the order of the items."""
+        while (entry := self.next()) is not None:
+            payload, fut = entry
+            yield payload, (None if fut is None else resolve(payload, fut))
+
 
 _DASK_CONTEXTS: dict = {}
-
-
 _DASK_LOCK = threading.Lock()
 
 
@@ -250,18 +255,16 @@ def _run_ordered_dask(client, fn, items, setup, window):
     slots = sum(client.nthreads().values()) or 1
     stream = _Window(items, lambda job: client.submit(_run_on_dask, setup_future, token, fn, job, pure=False),
                      window or 2 * slots)
+
+    def resolve(payload, fut):
+        try:
+            return fut.result()
+        except KilledWorker as exc:
+            # the scheduler already retried it on other workers (distributed.scheduler.allowed-failures)
+            return JobFailed(f"its Dask workers died running it ({exc})")
+
     try:
-        while (entry := stream.next()) is not None:
-            payload, fut = entry
-            if fut is None:
-                yield payload, None
-                continue
-            try:
-                out = fut.result()
-            except KilledWorker as exc:
-                # the scheduler already retried it on other workers (distributed.scheduler.allowed-failures)
-                out = JobFailed(f"its Dask workers died running it ({exc})")
-            yield payload, out
+        yield from stream.results(resolve)
     finally:
         for _, f in stream.pending:
             if f is not None:
@@ -284,7 +287,6 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
     threads : threads per worker (default ``cores // workers``), applied in each worker.
     window : jobs in flight at most (default ``2 * workers``); bounds the memory held by
         finished results that wait for an earlier, slower one.
-
     client : a ``distributed.Client``: the jobs run as Dask tasks on its workers instead
         (``workers`` and ``threads`` are the cluster's own); ``setup`` is scattered once.
 
@@ -304,31 +306,27 @@ def run_ordered(fn: Callable[[Any, Any], Any], items: Iterable[tuple[bool, Any]]
         return
 
     threads = threads or max(1, cpu_count() // workers)
-    window = window or 2 * workers
     pool = _Pool(setup, workers, threads)
     stream = _Window(items, lambda job: pool.executor.submit(_run_in_worker, fn, job), window or 2 * workers)
+
+    def resolve(payload, fut):
+        try:
+            return fut.result()
+        except BrokenProcessPool:
+            # which job killed the pool is unknown: every unfinished one runs again alone
+            logger.warning("a worker process died; rerunning the views it may have held one by one")
+            pending = stream.pending
+            redo = [payload] + [p for p, f in pending if f is not None and not _finished_ok(f)]
+            results = {id(p): f.result() for p, f in pending if f is not None and _finished_ok(f)}
+            results.update({id(p): pool.alone(fn, p) for p in redo})
+            pool.restart()
+            for entry in pending:
+                if entry[1] is not None:
+                    entry[1] = _Done(results[id(entry[0])])
+            return results[id(payload)]
+
     try:
-        while (entry := stream.next()) is not None:
-            payload, fut = entry
-            if fut is None:
-                yield payload, None
-                continue
-            try:
-                out = fut.result()
-            except BrokenProcessPool:
-                # which job killed the pool is unknown: every unfinished one runs again alone
-                logger.warning("a worker process died; rerunning the views it may have held one by one")
-                pending = stream.pending
-                redo = [payload] + [p for p, f in pending if f is not None and not _finished_ok(f)]
-                done = {id(p): f.result() for p, f in pending if f is not None and _finished_ok(f)}
-                results = {id(p): pool.alone(fn, p) for p in redo}
-                results.update(done)
-                pool.restart()
-                out = results[id(payload)]
-                for entry in pending:
-                    if entry[1] is not None:
-                        entry[1] = _Done(results[id(entry[0])])
-            yield payload, out
+        yield from stream.results(resolve)
     finally:
         pool.close()
 

@@ -547,22 +547,24 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
                                  sources=mv.sources.get(view.image_id, []) if mv is not None else [],
                                  t_obs=t_obs)
 
-    jobs = items()
     workers, threads = thread_plan(cfg.workers, len(entries))
-    if workers > 1 and not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str)):
-        logger.info("prior or refiner given as an object: the views run in this process (workers=1)")
-        workers = 1
-    setup = functools.partial(_DepthContext, cfg, image_dir, mv.views if mv is not None else {}, depth_unit, scale,
-                              stages if workers == 1 else None)
-    bar = tqdm(total=len(entries), desc="depth", unit="view", disable=not progress)
+    # stage objects given through the API cannot travel to other processes
+    objects = not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str))
     if client is not None:
-        if not (isinstance(dcfg.prior, str) and isinstance(dcfg.refiner, str)):
+        if objects:
             raise ConfigError("a Dask client needs the prior and refiner given by name or file path, not as objects")
         # workers may start elsewhere: every path they read is absolute
         wcfg = cfg if dcfg.mask_dir is None else cfg.with_options(mask_dir=str(Path(dcfg.mask_dir).resolve()))
         setup = functools.partial(_DepthContext, wcfg, image_dir.resolve(), mv.views if mv is not None else {},
                                   depth_unit, scale, None)
-    for payload, out in run_ordered(_compute_view, jobs, setup=setup, workers=workers, threads=threads,
+    else:
+        if workers > 1 and objects:
+            logger.info("prior or refiner given as an object: the views run in this process (workers=1)")
+            workers = 1
+        setup = functools.partial(_DepthContext, cfg, image_dir, mv.views if mv is not None else {}, depth_unit,
+                                  scale, stages if workers == 1 else None)
+    bar = tqdm(total=len(entries), desc="depth", unit="view", disable=not progress)
+    for payload, out in run_ordered(_compute_view, items(), setup=setup, workers=workers, threads=threads,
                                     client=client):
         bar.update(1)
         if not isinstance(payload, _ViewJob):
@@ -827,6 +829,8 @@ def _read_cloud(ply: Path):
 
 
 def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, client=None) -> FuseStageResult:
+    import json
+
     fcfg = cfg.fusion
     cameras = ws.read_json(CAMERAS_FILE)
     if not cameras:
@@ -938,99 +942,89 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
     if not streamed:
         writer.discard()
     try:
-        return _finish_fusion(cfg, ws, outcome, params, source, origin, k, rule, names, views, neighbours,
-                              load_depth, load_color, image_dir, staged_files, streamed, writer, stats_file)
+        if np.any(origin) and not streamed:
+            shift_geometry(outcome.point_cloud, outcome.mesh, origin)
+        t0 = time.perf_counter()
+        units = stats_file.get("units") if stats_file else None
+        summary = {
+            "params": {"voxel_size": params.voxel_size, "trunc_voxels": params.trunc_voxels,
+                       "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
+                       "block_resolution": params.block_resolution},
+            "params_from": source, "units": units or "units of the depth maps",
+            "origin": origin.tolist(),
+            "consistency_views": k, "rule": asdict(rule),
+            "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
+            "points_streamed": streamed,
+            "mesh_vertices": writer.n_vertices if streamed else len(outcome.mesh.vertices),
+            "mesh_triangles": writer.n_faces if streamed else len(outcome.mesh.triangles),
+            "per_view": outcome.view_stats,
+            "timings_s": dict(outcome.timings_s),
+        }
+        files, staged = {}, {str(final.relative_to(ws.root)): tmp for final, tmp in staged_files.items()}
+        if not streamed:
+            files["fused.ply"] = export.point_cloud_ply(outcome.point_cloud)
+        if streamed and fcfg.mesh and (fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth):
+            logger.warning("--mesh-clean, --mesh-decimate and --mesh-smooth need the whole mesh in memory: not applied "
+                           "to the streamed mesh of a tiled fusion (%d tiles)", outcome.tiles)
+            summary["mesh_post"] = "not applied (tiled fusion streams the mesh)"
+        if fcfg.mesh and not streamed:
+            mesh = outcome.mesh
+            if fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth:
+                mesh, summary["mesh_post"] = clean_mesh(mesh, decimate_faces=fcfg.mesh_decimate, clean=fcfg.mesh_clean,
+                                                        smooth_iterations=fcfg.mesh_smooth)
+                summary["mesh_vertices"], summary["mesh_triangles"] = len(mesh.vertices), len(mesh.triangles)
+            files["mesh.ply"] = export.mesh_ply(mesh)
+        summary["timings_s"]["encode"] = time.perf_counter() - t0
+        report = ws.read_json(REPORT_FILE, {}) or {}
+        report["fusion"] = summary
+        files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
+        ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"], staged=staged)
+        fused = ws / "fused.ply"
+        if fcfg.preview and summary["fused_points"] > 0:
+            from .preview import write_preview
+
+            t0 = time.perf_counter()
+            if streamed:
+                from .preview import cloud_views, in_view
+
+                # only the points the preview's two cameras can see, of a cloud too big to hold
+                cams = [views[n] for n in cloud_views(names)]
+
+                def seen(p: np.ndarray) -> np.ndarray:
+                    return np.any([in_view(p, c.K, c.cam_from_world, c.height, c.width, params.depth_max)
+                                   for c in cams], axis=0)
+
+                points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS, keep=seen)
+            else:
+                pcd = outcome.point_cloud
+                points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)
+            try:
+                write_preview(ws.root, image_dir, points=points, colors=colors)
+            except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
+                logger.warning("no preview.jpg: %s", exc)
+            summary["timings_s"]["preview"] = time.perf_counter() - t0
+            ws.update_report(fusion=summary)
+        formats = parse_formats(fcfg.export)
+        if formats and summary["fused_points"] > 0:
+            t0 = time.perf_counter()
+            pcd = outcome.point_cloud if not streamed else _read_cloud(fused)
+            formats_writer = FormatWriter(ws, views, names, load_depth, load_color, np.asarray(pcd.points),
+                                          np.asarray(pcd.colors) if pcd.has_colors() else None, neighbours)
+            done = {}
+            for fmt in formats:
+                done[fmt] = formats_writer.colmap() if fmt == "colmap" else formats_writer.nerfstudio() \
+                    if fmt == "nerfstudio" else formats_writer.gaussian_splatting(fcfg.gs_points)
+            summary["exports"] = {**done, "seconds": time.perf_counter() - t0}
+            ws.update_report(fusion=summary)
+        if summary["fused_points"] == 0:
+            raise EmptyResultError(
+                f"nothing was fused: 0 points in {fused} (no surface seen by more than "
+                f"{params.weight_threshold:g} view(s); see {ws / REPORT_FILE})")
+        return FuseStageResult(out_dir=ws.root, fused_ply=fused, mesh_ply=ws / "mesh.ply" if fcfg.mesh else None,
+                               summary=summary)
     finally:
         for tmp in staged_files.values():  # renamed by the commit; left only by an error before it
             tmp.unlink(missing_ok=True)
-
-
-def _finish_fusion(cfg, ws, outcome, params, source, origin, k, rule, names, views, neighbours, load_depth,
-                   load_color, image_dir, staged_files, streamed, writer, stats_file) -> FuseStageResult:
-    """The fusion stage's summary, final files (one commit), preview and exports."""
-    import json
-
-    fcfg = cfg.fusion
-    if np.any(origin) and not streamed:
-        shift_geometry(outcome.point_cloud, outcome.mesh, origin)
-    t0 = time.perf_counter()
-    units = stats_file.get("units") if stats_file else None
-    summary = {
-        "params": {"voxel_size": params.voxel_size, "trunc_voxels": params.trunc_voxels,
-                   "depth_max": params.depth_max, "weight_threshold": params.weight_threshold,
-                   "block_resolution": params.block_resolution},
-        "params_from": source, "units": units or "units of the depth maps",
-        "origin": origin.tolist(),
-        "consistency_views": k, "rule": asdict(rule),
-        "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
-        "points_streamed": streamed,
-        "mesh_vertices": writer.n_vertices if streamed else len(outcome.mesh.vertices),
-        "mesh_triangles": writer.n_faces if streamed else len(outcome.mesh.triangles),
-        "per_view": outcome.view_stats,
-        "timings_s": dict(outcome.timings_s),
-    }
-    files, staged = {}, {str(final.relative_to(ws.root)): tmp for final, tmp in staged_files.items()}
-    if not streamed:
-        files["fused.ply"] = export.point_cloud_ply(outcome.point_cloud)
-    if streamed and fcfg.mesh and (fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth):
-        logger.warning("--mesh-clean, --mesh-decimate and --mesh-smooth need the whole mesh in memory: not applied "
-                       "to the streamed mesh of a tiled fusion (%d tiles)", outcome.tiles)
-        summary["mesh_post"] = "not applied (tiled fusion streams the mesh)"
-    if fcfg.mesh and not streamed:
-        mesh = outcome.mesh
-        if fcfg.mesh_clean or fcfg.mesh_decimate is not None or fcfg.mesh_smooth:
-            mesh, summary["mesh_post"] = clean_mesh(mesh, decimate_faces=fcfg.mesh_decimate, clean=fcfg.mesh_clean,
-                                                    smooth_iterations=fcfg.mesh_smooth)
-            summary["mesh_vertices"], summary["mesh_triangles"] = len(mesh.vertices), len(mesh.triangles)
-        files["mesh.ply"] = export.mesh_ply(mesh)
-    summary["timings_s"]["encode"] = time.perf_counter() - t0
-    report = ws.read_json(REPORT_FILE, {}) or {}
-    report["fusion"] = summary
-    files[REPORT_FILE] = (json.dumps(report, indent=2) + "\n").encode()
-    ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"], staged=staged)
-    fused = ws / "fused.ply"
-    if fcfg.preview and summary["fused_points"] > 0:
-        from .preview import write_preview
-
-        t0 = time.perf_counter()
-        if streamed:
-            from .preview import cloud_views, in_view
-
-            # only the points the preview's two cameras can see, of a cloud too big to hold
-            cams = [views[n] for n in cloud_views(names)]
-
-            def seen(p: np.ndarray) -> np.ndarray:
-                return np.any([in_view(p, c.K, c.cam_from_world, c.height, c.width, params.depth_max)
-                               for c in cams], axis=0)
-
-            points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS, keep=seen)
-        else:
-            pcd = outcome.point_cloud
-            points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)
-        try:
-            write_preview(ws.root, image_dir, points=points, colors=colors)
-        except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
-            logger.warning("no preview.jpg: %s", exc)
-        summary["timings_s"]["preview"] = time.perf_counter() - t0
-        ws.update_report(fusion=summary)
-    formats = parse_formats(fcfg.export)
-    if formats and summary["fused_points"] > 0:
-        t0 = time.perf_counter()
-        pcd = outcome.point_cloud if not streamed else _read_cloud(fused)
-        formats_writer = FormatWriter(ws, views, names, load_depth, load_color, np.asarray(pcd.points),
-                                      np.asarray(pcd.colors) if pcd.has_colors() else None, neighbours)
-        done = {}
-        for fmt in formats:
-            done[fmt] = formats_writer.colmap() if fmt == "colmap" else formats_writer.nerfstudio() \
-                if fmt == "nerfstudio" else formats_writer.gaussian_splatting(fcfg.gs_points)
-        summary["exports"] = {**done, "seconds": time.perf_counter() - t0}
-        ws.update_report(fusion=summary)
-    if summary["fused_points"] == 0:
-        raise EmptyResultError(
-            f"nothing was fused: 0 points in {fused} (no surface seen by more than "
-            f"{params.weight_threshold:g} view(s); see {ws / REPORT_FILE})")
-    return FuseStageResult(out_dir=ws.root, fused_ply=fused, mesh_ply=ws / "mesh.ply" if fcfg.mesh else None,
-                           summary=summary)
 
 
 # ---------------------------------------------------------------------------- both
