@@ -1,8 +1,9 @@
 """Numba kernels of the multigrid-preconditioned CG solver of :mod:`.poisson` (private).
 
-``solve(CX, CY, D, b, escale, coarsest, rtol, maxiter)`` solves (L_c + diag(D)) r = b
-for the 5-point weighted Laplacian L_c given by its padded float32 edge weights and
-returns ``(r, iterations, levels)``. See :mod:`.poisson` for the method.
+``solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace)`` solves
+(L_c + diag(D)) r = b for the 5-point weighted Laplacian L_c given by its padded
+float32 edge weights and returns ``(r, iterations, levels)``; a :class:`Workspace`
+holds every array of one shape between calls. See :mod:`.poisson` for the method.
 """
 
 from __future__ import annotations
@@ -59,38 +60,46 @@ def _coarsen(CX, CY, D, CXc, CYc, Dc, escale):
 
 
 @nb.njit(**_JIT)
-def _build_hierarchy(CX0, CY0, D0, escale, coarsest):
-    """Float32 multigrid hierarchy from the fine level (padded float32 arrays); returns
-    typed lists (fine first) of CX, CY, DG, INVD, X, B and the coarsest Cholesky factor."""
+def _alloc_hierarchy(hp, wp, coarsest):
+    """Zeroed float32 arrays of every level for a padded (hp, wp) fine level: typed lists
+    (fine first) of CX, CY, D, DG, INVD, X, B. The fine CX, CY, D slots are placeholders
+    that :func:`_fill_hierarchy` replaces by the system's own arrays."""
     CXs = List()
     CYs = List()
+    Ds = List()
     DGs = List()
     IVs = List()
     Xs = List()
     Bs = List()
-    CX, CY, D = CX0, CY0, D0
     while True:
-        hp, wp = CX.shape
-        DG = np.empty((hp, wp), dtype=np.float32)  # padding is never read
-        IV = np.empty((hp, wp), dtype=np.float32)
-        _diag(CX, CY, D, DG, IV)
-        CXs.append(CX)
-        CYs.append(CY)
-        DGs.append(DG)
-        IVs.append(IV)
+        CXs.append(np.zeros((hp, wp), dtype=np.float32))
+        CYs.append(np.zeros((hp, wp), dtype=np.float32))
+        Ds.append(np.zeros((hp, wp), dtype=np.float32))
+        DGs.append(np.zeros((hp, wp), dtype=np.float32))
+        IVs.append(np.zeros((hp, wp), dtype=np.float32))
         Xs.append(np.zeros((hp, wp), dtype=np.float32))
         Bs.append(np.zeros((hp, wp), dtype=np.float32))
         h, w = hp - 2, wp - 2
         if h * w <= coarsest or (h == 1 and w == 1):
             break
-        hc, wc = (h + 1) // 2, (w + 1) // 2
-        CXc = np.zeros((hc + 2, wc + 2), dtype=np.float32)
-        CYc = np.zeros((hc + 2, wc + 2), dtype=np.float32)
-        Dc = np.zeros((hc + 2, wc + 2), dtype=np.float32)
-        _coarsen(CX, CY, D, CXc, CYc, Dc, escale)
-        CX, CY, D = CXc, CYc, Dc
-    Lc = _dense_factor(CXs[-1], CYs[-1], DGs[-1])
-    return CXs, CYs, DGs, IVs, Xs, Bs, Lc
+        hp, wp = (h + 1) // 2 + 2, (w + 1) // 2 + 2
+    return CXs, CYs, Ds, DGs, IVs, Xs, Bs
+
+
+@nb.njit(**_JIT)
+def _fill_hierarchy(CX0, CY0, D0, escale, CXs, CYs, Ds, DGs, IVs):
+    """The float32 multigrid hierarchy of the fine level (padded float32 arrays) into
+    the arrays of :func:`_alloc_hierarchy` (every interior entry is rewritten, the
+    padding stays zero); returns the coarsest level's Cholesky factor."""
+    CXs[0] = CX0
+    CYs[0] = CY0
+    Ds[0] = D0
+    L = len(CXs)
+    for l in range(L):
+        _diag(CXs[l], CYs[l], Ds[l], DGs[l], IVs[l])
+        if l + 1 < L:
+            _coarsen(CXs[l], CYs[l], Ds[l], CXs[l + 1], CYs[l + 1], Ds[l + 1], escale)
+    return _dense_factor(CXs[L - 1], CYs[L - 1], DGs[L - 1])
 
 
 @nb.njit(**_JIT)
@@ -386,17 +395,13 @@ def _true_residual(r, x, b, q, CX, CY, D, B0):
 
 
 @nb.njit(**_JIT)
-def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter):
+def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, r, q, q32, p):
     """Multigrid-preconditioned CG on the fine level. x, b: padded float64; CX, CY, D:
     the padded float32 fine weights (the system as stored). Residual and iterate are
     float64; search directions and A p are float32, so the recursive residual may
     drift: on convergence the true residual is recomputed in float64 and CG restarts
     from it unless ||b - A x||_2 <= rtol ||b||_2. Returns the number of iterations."""
     hp, wp = x.shape
-    r = np.zeros((hp, wp))
-    q = np.zeros((hp, wp))
-    q32 = np.zeros((hp, wp), dtype=np.float32)
-    p = np.zeros((hp, wp), dtype=np.float32)
     bn2 = _dot_rz(b, b)
     if bn2 == 0.0:
         x[:, :] = 0.0
@@ -440,10 +445,36 @@ def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter):
 
 
 @nb.njit(**_JIT)
-def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter):
-    """Build the hierarchy and run the preconditioned CG, all in compiled code (typed
-    lists never cross into Python). Returns (r padded float64, iterations, levels)."""
-    CXs, CYs, DGs, IVs, Xs, Bs, Lc = _build_hierarchy(CX, CY, D, escale, coarsest)
-    x = np.zeros(b.shape)
-    it = _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter)
-    return x, it, len(Xs)
+def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, Bs, x, r, q, q32, p):
+    Lc = _fill_hierarchy(CX, CY, D, escale, CXs, CYs, Ds, DGs, IVs)
+    x[:, :] = 0.0
+    p[:, :] = 0.0
+    it = _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, r, q, q32, p)
+    return it, len(Xs)
+
+
+class Workspace:
+    """Every array the solver needs for one padded fine shape (about 60 bytes per
+    pixel), kept between calls: fresh arrays of that size cost page faults on each
+    call, which measured up to a third of the solve."""
+
+    def __init__(self, shape: tuple[int, int], coarsest: int):
+        hp, wp = shape
+        self.key = (hp, wp, coarsest)
+        self.levels = _alloc_hierarchy(hp, wp, coarsest)
+        self.x = np.zeros((hp, wp))
+        self.r = np.zeros((hp, wp))
+        self.q = np.zeros((hp, wp))
+        self.q32 = np.zeros((hp, wp), dtype=np.float32)
+        self.p = np.zeros((hp, wp), dtype=np.float32)
+
+
+def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace=None):
+    """Build the hierarchy and run the preconditioned CG in ``workspace`` (a
+    :class:`Workspace` of this shape; a new one if None). Returns (r padded float64,
+    a view into the workspace; iterations; levels)."""
+    ws = workspace if workspace is not None else Workspace(CX.shape, coarsest)
+    if ws.key != (CX.shape[0], CX.shape[1], coarsest):
+        raise ValueError(f"workspace {ws.key} does not fit {CX.shape} / coarsest {coarsest}")
+    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.x, ws.r, ws.q, ws.q32, ws.p)
+    return ws.x, it, levels

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import Optional
@@ -81,6 +82,21 @@ logger = logging.getLogger(__name__)
 __all__ = ["PoissonSystem", "poisson_align", "poisson_system", "solve_poisson_system", "poisson_matrix"]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+# poisson_align keeps one set of buffers per thread for the last view shape: allocating
+# ~25 MB afresh per 640x480 view cost up to 10 ms of page faults.
+_local = threading.local()
+
+
+def _buffers(H: int, W: int, coarsest: int):
+    """This thread's (system arrays, solver workspace) for (H, W), made on first use."""
+    held = getattr(_local, "held", None)
+    if held is None or held[0] != (H, W, coarsest):
+        arrays = dict(f=np.empty((H, W)), cx_p=np.zeros((H + 2, W + 2), dtype=np.float32),
+                      cy_p=np.zeros((H + 2, W + 2), dtype=np.float32),
+                      d_p=np.zeros((H + 2, W + 2), dtype=np.float32), b_p=np.zeros((H + 2, W + 2)))
+        held = _local.held = ((H, W, coarsest), arrays, _multigrid.Workspace((H + 2, W + 2), coarsest))
+    return held[1], held[2]
 
 
 @dataclass
@@ -196,8 +212,11 @@ def poisson_system(
     eps: float = 1e-6,
     anchor_radius: float = 0.0,
     global_fit: bool = True,
+    _arrays: Optional[dict] = None,
 ) -> PoissonSystem:
     """Assemble the Poisson problem of :func:`poisson_align` (same parameters).
+
+    ``_arrays`` (private): preallocated f, cx_p, cy_p, d_p, b_p to assemble into.
 
     Returns
     -------
@@ -251,19 +270,25 @@ def poisson_system(
 
     # Weights are stored in float32 (the multigrid works on them directly); the system
     # both solvers solve is the one with these rounded weights (relative change < 6e-8).
+    if _arrays is None:
+        f = np.empty((H, W))
+        cx_p = np.zeros((H + 2, W + 2), dtype=np.float32)
+        cy_p = np.zeros((H + 2, W + 2), dtype=np.float32)
+        d_p = np.zeros((H + 2, W + 2), dtype=np.float32)
+        b_p = np.zeros((H + 2, W + 2))
+    else:
+        f, cx_p, cy_p, d_p, b_p = (_arrays[k] for k in ("f", "cx_p", "cy_p", "d_p", "b_p"))
+        for a in (cx_p, cy_p, d_p, b_p):
+            a.fill(0)
     with np.errstate(invalid="ignore", divide="ignore"):
         if global_fit:
-            f = alpha * relative_depth
+            np.multiply(relative_depth, alpha, out=f)
             f += beta
             np.maximum(f, floor, out=f)
             np.log(f, out=f)
         else:
-            f = np.log(relative_depth)
+            np.log(relative_depth, out=f)
             f += logscale
-    cx_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-    cy_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-    d_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-    b_p = np.zeros((H + 2, W + 2))
     _assemble(vm, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
     res = np.log(s_pts) - f[ys, xs]  # log residuals at the anchors
     oy, ox = _footprint(anchor_radius) if anchor_radius > 0 else (np.zeros(1, np.int64),) * 2
@@ -281,6 +306,7 @@ def solve_poisson_system(
     maxiter: int = 200,
     coarsest: int = 100,
     edge_scale: float = 0.5,
+    _workspace: Optional[_multigrid.Workspace] = None,
 ) -> tuple[np.ndarray, dict]:
     """Solve (L_c + diag(d)) r = b of :func:`poisson_system` for the log correction r.
 
@@ -299,6 +325,7 @@ def solve_poisson_system(
         Coarsen until a level has at most this many pixels; that level is solved densely.
     edge_scale : float
         Scale of the coarse-level edge weights (0.5: see ``_coarsen``).
+    _workspace : private; the solver's buffers (then ``r_p`` is a view into them).
 
     Returns
     -------
@@ -318,7 +345,7 @@ def solve_poisson_system(
         # tighten the tolerance by the heaviest anchor so heavy weights keep the accuracy
         rtol_eff = float(rtol) / max(1.0, float(d_p.max()))
         r_p, it, levels = _multigrid.solve(cx_p, cy_p, d_p, b_p, np.float32(edge_scale), int(coarsest),
-                                           rtol_eff, int(maxiter))
+                                           rtol_eff, int(maxiter), _workspace)
         if it >= maxiter:
             logger.warning("poisson multigrid: no convergence to rtol %.1e in %d iterations",
                            rtol, maxiter)
@@ -442,9 +469,13 @@ def poisson_align(
     prior values are left out; the output is finite everywhere.
     """
     t0 = time.perf_counter()
+    shape = np.shape(relative_depth)
+    arrays = workspace = None
+    if solver == "multigrid" and len(shape) == 2:
+        arrays, workspace = _buffers(shape[0], shape[1], int(solver_options.get("coarsest", 100)))
     system = poisson_system(relative_depth, sparse_depth, weights=weights, valid=valid,
                             gradient_confidence=gradient_confidence, lam=lam, eps=eps,
-                            anchor_radius=anchor_radius, global_fit=global_fit)
+                            anchor_radius=anchor_radius, global_fit=global_fit, _arrays=arrays)
     t1 = time.perf_counter()
     vm, f = system.valid, system.f
     H, W = f.shape
@@ -453,7 +484,8 @@ def poisson_align(
         info = dict(solver="none (one point: scale-only fit)", iterations=0, levels=0,
                     seconds=0.0)
     else:
-        r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, **solver_options)
+        r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, _workspace=workspace,
+                                         **solver_options)
     out = np.empty((H, W), dtype=np.float32)
     _log_result(f, r_p, vm, out)
     np.exp(out, out=out)
