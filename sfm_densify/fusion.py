@@ -294,18 +294,39 @@ class TSDFFusion:
 
         self.params = params
         self.device = _device(device)
-        # Open3D allocates every block up front (80 KiB each at 16^3 voxels), and a grid
-        # that fills up rehashes slowly: callers that know the block count pass it
+        # Open3D allocates every block up front (32 KiB each at 16^3 voxels), and a grid
+        # that fills up rehashes slowly: callers that know the block count pass it. No
+        # colour channel: colours are sampled from the views afterwards (vertex_colours),
+        # which cut integration by a third (measured: 61 -> 42 ms per 640x480 view)
         self.grid = o3d.t.geometry.VoxelBlockGrid(
-            attr_names=("tsdf", "weight", "color"),
-            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-            attr_channels=((1), (1), (3)),
+            attr_names=("tsdf", "weight"),
+            attr_dtypes=(o3c.float32, o3c.float32),
+            attr_channels=((1), (1)),
             voxel_size=params.voxel_size,
             block_resolution=params.block_resolution,
             block_count=int(block_count),
             device=self.device,
         )
+        self.capacity = int(block_count)
         self.n_integrated = 0
+
+    def clear(self) -> bool:
+        """Empty the grid for another tile, keeping its memory: a new grid costs about
+        20 ms per 1,000 blocks (Open3D allocates and zeroes them), zeroing the blocks
+        that were used costs a few. Returns False where this is not possible (a CUDA
+        grid, whose buffers numpy cannot reach); the caller then makes a new grid."""
+        if self.device.get_type() != self.device.DeviceType.CPU:
+            return False
+        import open3d.core as o3c
+
+        hashmap = self.grid.hashmap()
+        if hashmap.size():
+            used = hashmap.active_buf_indices().numpy().astype(np.int64)
+            for k in range(2):  # tsdf, weight: a reused block starts from zero
+                hashmap.value_tensor(k).numpy()[used] = 0
+            hashmap.erase(o3c.Tensor(hashmap.key_tensor().numpy()[used]))
+        self.n_integrated = 0
+        return True
 
     def _frame(self, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
         import open3d as o3d
@@ -337,20 +358,18 @@ class TSDFFusion:
             return np.zeros((0, 3), np.int32)
         return blocks.cpu().numpy().astype(np.int32).reshape(-1, 3)
 
-    def integrate(self, depth: np.ndarray, color: Optional[np.ndarray], K: np.ndarray,
-                  cam_from_world: np.ndarray, blocks: Optional[np.ndarray] = None) -> None:
-        """Fuse one view.
+    def integrate(self, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                  blocks: Optional[np.ndarray] = None) -> None:
+        """Fuse one view's depth.
 
         Parameters
         ----------
         depth : (H, W) float32 camera z in scene units, 0 = no value.
-        color : (H, W, 3) uint8 RGB or None.
         K : (3, 3) pinhole intrinsics, COLMAP pixel convention.
         cam_from_world : (3, 4) world-to-camera pose, scene units.
         blocks : (N, 3) int32 block coordinates to update (a subset of what
             :meth:`block_coordinates` gives, for a spatial tile); None: all it touches.
         """
-        import open3d as o3d
         import open3d.core as o3c
 
         depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
@@ -364,35 +383,130 @@ class TSDFFusion:
         d_img, intr, extr = self._frame(depth, K, cam_from_world)
         coords = o3c.Tensor(np.ascontiguousarray(blocks, dtype=np.int32)).to(self.device)
         p = self.params
-        if color is None:
-            self.grid.integrate(coords, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
-        else:
-            c = np.ascontiguousarray(color, dtype=np.float32) / 255.0
-            c_img = o3d.t.geometry.Image(o3c.Tensor(c).to(self.device))
-            self.grid.integrate(coords, d_img, c_img, intr, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
+        self.grid.integrate(coords, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
         self.n_integrated += 1
 
-    def mesh(self, weight_threshold: Optional[float] = None):
-        """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex colours and normals."""
+    def mesh(self, weight_threshold: Optional[float] = None,
+             colorize: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+        """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex
+        normals, and colours where ``colorize`` is given: ``colorize((V, 3) vertices)``
+        returns their (V, 3) RGB in [0, 1] (e.g. :func:`vertex_colours`)."""
         import open3d as o3d
 
         wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
         if self.n_integrated == 0:  # Open3D aborts on an empty grid
             return o3d.geometry.TriangleMesh()
-        mesh = canonical_mesh(self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy())
+        try:
+            raw = self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy()
+        except RuntimeError as exc:
+            # Open3D 0.20 fails on a grid without colours whose surface is empty (it sets
+            # an empty colour tensor): that is an empty mesh
+            if "SetVertexColors" not in str(exc):
+                raise
+            raw = o3d.geometry.TriangleMesh()
+        if colorize is not None and len(raw.vertices):
+            raw.vertex_colors = o3d.utility.Vector3dVector(colorize(np.asarray(raw.vertices)))
+        mesh = canonical_mesh(raw)
         if len(mesh.vertices) == 0:
             logger.info("no surface has a TSDF weight above %.3g: the mesh (of this grid or tile) is empty", wt)
         set_vertex_normals(mesh)
         return mesh
 
     def point_cloud(self, weight_threshold: Optional[float] = None, mesh=None):
-        """Surface points (legacy ``open3d.geometry.PointCloud``) with colours and normals.
+        """Surface points (legacy ``open3d.geometry.PointCloud``) with normals (and the
+        colours of ``mesh``, where given).
 
         The points are the TSDF's zero crossings, taken as the marching-cubes
         vertices: ``VoxelBlockGrid.extract_point_cloud`` returns no point on the CPU
         in Open3D 0.20 (seen here), and the vertices are the same crossings.
         """
         return point_cloud_of(self.mesh(weight_threshold) if mesh is None else mesh)
+
+
+@nb.njit(cache=True, nogil=True)
+def _accumulate_colours(V, mask, depth, color, K, R, t, trunc, sums, counts, best_err, best_col):
+    """Adds one view's colour to the vertices it sees: a vertex (fusion frame) is seen when
+    it projects into the image in front of the camera and the depth at its pixel is
+    within ``trunc`` of its own z; the colour is sampled bilinearly (pixel centres at
+    +0.5, COLMAP's convention). Vertices outside that band keep the sample of the view
+    whose depth came closest (``best_*``), the fallback of a vertex no view sees."""
+    H, W = depth.shape
+    for n in range(V.shape[0]):
+        if not mask[n]:
+            continue
+        x = R[0, 0] * V[n, 0] + R[0, 1] * V[n, 1] + R[0, 2] * V[n, 2] + t[0]
+        y = R[1, 0] * V[n, 0] + R[1, 1] * V[n, 1] + R[1, 2] * V[n, 2] + t[1]
+        z = R[2, 0] * V[n, 0] + R[2, 1] * V[n, 1] + R[2, 2] * V[n, 2] + t[2]
+        if z <= 0.0:
+            continue
+        u = (K[0, 0] * x + K[0, 1] * y) / z + K[0, 2]
+        v = K[1, 1] * y / z + K[1, 2]
+        if not (u >= 0.0 and v >= 0.0 and u < W and v < H):
+            continue
+        d = depth[int(v), int(u)]
+        if d <= 0.0:
+            continue
+        err = abs(d - z)
+        if err > trunc and err >= best_err[n]:
+            continue
+        su = min(max(u - 0.5, 0.0), W - 1.0)
+        sv = min(max(v - 0.5, 0.0), H - 1.0)
+        j0 = min(int(su), W - 2) if W > 1 else 0
+        i0 = min(int(sv), H - 2) if H > 1 else 0
+        j1 = min(j0 + 1, W - 1)
+        i1 = min(i0 + 1, H - 1)
+        a = su - j0
+        b = sv - i0
+        for k in range(3):
+            c = ((1 - a) * (1 - b) * color[i0, j0, k] + a * (1 - b) * color[i0, j1, k]
+                 + (1 - a) * b * color[i1, j0, k] + a * b * color[i1, j1, k]) / 255.0
+            if err <= trunc:
+                sums[n, k] += c
+            else:
+                best_col[n, k] = c
+        if err <= trunc:
+            counts[n] += 1
+        else:
+            best_err[n] = err
+
+
+def vertex_colours(vertices: np.ndarray, views, trunc: float,
+                   masks: Optional[Callable[[int], np.ndarray]] = None) -> np.ndarray:
+    """Colours of surface points, sampled from the views that see them.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float points, the frame of the poses (fusion frame).
+    views : iterable of ``(depth (H, W) float32 camera z, colour (H, W, 3) uint8 RGB or
+        None, K (3, 3), cam_from_world (3, 4))``, in a fixed order.
+    trunc : a view sees a point when the depth at its pixel is within this distance of
+        the point's own z (scene units; the TSDF truncation distance).
+    masks : ``masks(k) -> (V,) bool``, the points view k may colour (default all).
+
+    Returns
+    -------
+    (V, 3) float64 RGB in [0, 1]: the mean of the bilinear samples of the views that see
+    each point; where none does, the sample of the view whose depth came closest; 0.5
+    where no view has the point in its image.
+    """
+    V = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    sums = np.zeros((len(V), 3))
+    counts = np.zeros(len(V))
+    best_err = np.full(len(V), np.inf)
+    best_col = np.full((len(V), 3), 0.5)
+    every = np.ones(len(V), bool)
+    for k, (depth, colour, K, T) in enumerate(views):
+        if colour is None:
+            continue
+        T = np.asarray(T, dtype=np.float64)
+        _accumulate_colours(V, every if masks is None else masks(k),
+                            np.ascontiguousarray(depth, dtype=np.float32), np.ascontiguousarray(colour),
+                            np.asarray(K, dtype=np.float64), np.ascontiguousarray(T[:, :3]),
+                            np.ascontiguousarray(T[:, 3]), float(trunc), sums, counts, best_err, best_col)
+    seen = counts > 0
+    out = best_col
+    out[seen] = sums[seen] / counts[seen, None]
+    return out
 
 
 def point_cloud_of(mesh):
@@ -685,11 +799,13 @@ def _key_blocks(keys: np.ndarray) -> np.ndarray:
     return (np.stack([keys >> 42, (keys >> 21) & mask, keys & mask], 1) - _KEY_BIAS).astype(np.int32)
 
 
-def tiles_of_blocks(blocks: np.ndarray, tile_blocks: int, margin: int = TILE_MARGIN_BLOCKS) -> np.ndarray:
-    """(N, 3) block coordinates -> (T, 3) int64 unique indices of the tiles whose core
-    (``tile_blocks`` blocks per edge) grown by ``margin`` blocks holds any of them."""
+def tile_block_counts(blocks: np.ndarray, tile_blocks: int,
+                      margin: int = TILE_MARGIN_BLOCKS) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) unique block coordinates -> the (T, 3) int64 unique indices of the tiles
+    whose core (``tile_blocks`` blocks per edge) grown by ``margin`` blocks holds any of
+    them, and (T,) how many of the blocks each holds."""
     if not len(blocks):
-        return np.zeros((0, 3), np.int64)
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     b = blocks.astype(np.int64)
     lo, hi = (b - margin) // tile_blocks, (b + margin) // tile_blocks
     out = []
@@ -699,7 +815,14 @@ def tiles_of_blocks(blocks: np.ndarray, tile_blocks: int, margin: int = TILE_MAR
                 t = lo + [dx, dy, dz]
                 ok = np.all(t <= hi, axis=1)
                 out.append(t[ok])
-    return np.unique(np.concatenate(out), axis=0)
+    tiles, counts = np.unique(np.concatenate(out), axis=0, return_counts=True)
+    return tiles, counts
+
+
+def tiles_of_blocks(blocks: np.ndarray, tile_blocks: int, margin: int = TILE_MARGIN_BLOCKS) -> np.ndarray:
+    """(N, 3) block coordinates -> (T, 3) int64 unique indices of the tiles whose core
+    (``tile_blocks`` blocks per edge) grown by ``margin`` blocks holds any of them."""
+    return tile_block_counts(blocks, tile_blocks, margin)[0]
 
 
 def _in_tile(blocks: np.ndarray, tile: np.ndarray, tile_blocks: int, margin: int) -> np.ndarray:
@@ -880,18 +1003,64 @@ class TileTask:
     """One tile of the fusion's second pass: its index (in tiles), the views that reach it
     as ``(index, K, cam_from_world, blocks, twice blocks)`` with the blocks already
     limited to the tile, its block count, and what to return: ``mode`` "mesh" (one grid:
-    the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces)."""
+    the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces),
+    and the block count of the largest tile (``grid_blocks``), the size of the grid that a
+    process keeps for its tiles."""
 
     tile: np.ndarray
     tile_blocks: int
     n_blocks: int
     views: list
     mode: str
+    grid_blocks: int = 0  # the largest tile's block count: a reused grid is made that large
 
 
 class _TileContext:
+    """What a process that fuses tiles keeps between them: the settings, the scratch maps
+    and one grid, cleared and reused while it is large enough."""
+
     def __init__(self, params: FusionParams, device: str, scratch: "_Scratch"):
         self.params, self.device, self.scratch = params, device, scratch
+        self.grid: Optional[TSDFFusion] = None
+
+    def empty_grid(self, n_blocks: int, grid_blocks: int = 0) -> TSDFFusion:
+        """An empty grid for ``n_blocks`` blocks; a new one is made for the largest tile
+        (``grid_blocks``), so that every later tile fits it."""
+        need = int(BLOCK_SLACK * n_blocks) + 64
+        if self.grid is not None and self.grid.capacity >= need and self.grid.clear():
+            return self.grid
+        self.grid = None  # free the old grid before the new one is allocated
+        self.grid = TSDFFusion(self.params, device=self.device,
+                               block_count=max(need, int(BLOCK_SLACK * grid_blocks) + 64))
+        return self.grid
+
+
+def _tile_colours(ctx: _TileContext, task: TileTask, vertices: np.ndarray) -> np.ndarray:
+    """:func:`vertex_colours` of a tile's vertices from its views, each view colouring only
+    the vertices in the TSDF blocks it was integrated into: so a vertex gets the same
+    colour in any tiling (its block's views are all members of the tile that owns it)."""
+    params = ctx.params
+    vb = np.floor(vertices / (params.voxel_size * params.block_resolution)).astype(np.int64)
+    view_keys = [np.unique(np.concatenate([_block_keys(b) for b in e[3:] if b is not None] or
+                                          [np.zeros(0, np.int64)])) for e in task.views]
+    keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
+    vkeys = _block_keys(vb)
+    at = np.clip(np.searchsorted(keys, vkeys), 0, max(len(keys) - 1, 0))
+    known = (keys[at] == vkeys) if len(keys) else np.zeros(len(vkeys), bool)
+
+    def masks(k):
+        member = np.zeros(len(keys), bool)
+        member[np.searchsorted(keys, view_keys[k])] = True
+        return known & member[at]
+
+    def views():
+        for i, K, T, _, _ in task.views:
+            depth = ctx.scratch.get(f"{i}")
+            if ctx.scratch.has(f"{i}.twice"):
+                depth = np.where(depth > 0, depth, ctx.scratch.get(f"{i}.twice"))
+            yield depth, ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None, K, T
+
+    return vertex_colours(vertices, views(), params.trunc_voxels * params.voxel_size, masks)
 
 
 def fuse_tile(ctx: _TileContext, task: TileTask):
@@ -899,15 +1068,14 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     this process or as a Dask task (the checked depth maps are then read from a scratch
     folder every worker sees). Returns ``(result, seconds)``."""
     t0 = time.perf_counter()
-    tsdf = TSDFFusion(ctx.params, device=ctx.device, block_count=int(BLOCK_SLACK * task.n_blocks) + 64)
+    tsdf = ctx.empty_grid(task.n_blocks, task.grid_blocks)
     for i, K, T, blocks, twice_blocks in task.views:
-        color = ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None
         for suffix, b in (("", blocks), (".twice", twice_blocks)):
             if b is not None and len(b):
-                tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), color, K, T, b)
+                tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), K, T, b)
     t1 = time.perf_counter()
-    mesh = tsdf.mesh()
-    del tsdf
+    coloured = any(ctx.scratch.has(f"{e[0]}.color") for e in task.views)
+    mesh = tsdf.mesh(colorize=functools.partial(_tile_colours, ctx, task) if coloured else None)
     if task.mode == "mesh":
         out = mesh
     else:
@@ -1005,12 +1173,14 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         tile_blocks = max(1, (tile_voxels or AUTO_TILE_VOXELS) // res) if tiled else 0
         members: dict[tuple, list[int]] = {}
         if tiled:
-            tiles = tiles_of_blocks(_key_blocks(all_keys), tile_blocks)
+            tiles, tile_counts = tile_block_counts(_key_blocks(all_keys), tile_blocks)
+            grid_blocks = int(tile_counts.max(initial=0))
             for i, pair in enumerate(view_blocks):
                 for t in tiles_of_blocks(np.concatenate([b for b in pair if b is not None]), tile_blocks):
                     members.setdefault(tuple(t.tolist()), []).append(i)
         else:
             tiles = np.zeros((1, 3), np.int64)
+            grid_blocks = len(all_keys)
             members[(0, 0, 0)] = list(range(len(views)))
         logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
@@ -1029,7 +1199,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                 # the tile's blocks are those its views' blocks, cut to the tile, make up
                 n_blocks = len(np.unique(np.concatenate(
                     [_block_keys(b) for e in entries for b in e[3:] if b is not None] or [np.zeros(0, np.int64)])))
-                yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode)
+                yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode,
+                                     grid_blocks=grid_blocks)
 
         # starting a worker costs about 2 s (imports, numba caches): worth it for many tiles only
         n_workers, threads = (thread_plan(workers, len(tiles), auto_min_jobs=AUTO_MIN_TILES) if tiled

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sfm_densify.fusion import FusionParams, TSDFFusion, fusion_params_from_stats
+from sfm_densify.fusion import FusionParams, TSDFFusion, fusion_params_from_stats, vertex_colours
 
 
 def _look_at_box_views():
@@ -39,9 +39,10 @@ def _box_depth(K, T, w, h, half):
 def test_plane_is_recovered_at_its_depth():
     K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
     f = TSDFFusion(FusionParams(voxel_size=0.02, depth_max=5, weight_threshold=0.5), "cpu")
-    f.integrate(np.full((60, 80), 2.0, np.float32), np.full((60, 80, 3), 200, np.uint8), K,
-                np.hstack([np.eye(3), np.zeros((3, 1))]))
-    pcd = f.point_cloud()
+    depth, T = np.full((60, 80), 2.0, np.float32), np.hstack([np.eye(3), np.zeros((3, 1))])
+    f.integrate(depth, K, T)
+    view = (depth, np.full((60, 80, 3), 200, np.uint8), K, T)
+    pcd = f.point_cloud(mesh=f.mesh(colorize=lambda v: vertex_colours(v, [view], 0.08)))
     p = np.asarray(pcd.points)
     assert len(p) > 1000
     np.testing.assert_allclose(p[:, 2], 2.0, atol=0.01)  # half a voxel
@@ -52,11 +53,39 @@ def test_plane_is_recovered_at_its_depth():
     assert np.abs(np.abs(np.asarray(pcd.normals)[:, 2]) - 1).max() < 1e-3
 
 
+def test_vertex_colours_are_sampled_where_the_views_see_the_points():
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    T = np.hstack([np.eye(3), np.zeros((3, 1))])
+    depth = np.full((60, 80), 2.0, np.float32)
+    colour = np.zeros((60, 80, 3), np.uint8)
+    colour[:, :40] = (255, 0, 0)
+    colour[:, 40:] = (0, 0, 255)
+    # points on the plane z = 2 at the centres of pixels (x 10 and 70, y 30), and one at
+    # the left/right border (u = 40 exactly: halfway between the centres 39.5 and 40.5)
+    pts = np.array([[(10.5 - 40) / 50, 0.01, 2.0], [(70.5 - 40) / 50, 0.01, 2.0], [0.0, 0.01, 2.0]])
+    far = pts + [0, 0, 0.5]  # 0.5 behind the surface: outside the band, closest-view fallback
+    out = vertex_colours(np.vstack([pts, far, [[5.0, 0, 2.0]]]), [(depth, colour, K, T)], trunc=0.08)
+    np.testing.assert_allclose(out[0], [1, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(out[1], [0, 0, 1], atol=1e-9)
+    np.testing.assert_allclose(out[2], [0.5, 0, 0.5], atol=1e-9)
+    np.testing.assert_allclose(out[3:5], [[1, 0, 0], [0, 0, 1]], atol=0.02)  # fallback sample
+    np.testing.assert_allclose(out[6], [0.5, 0.5, 0.5])  # outside the image: grey
+    # a second view that sees the points in green: the mean of the two
+    green = np.zeros_like(colour)
+    green[..., 1] = 255
+    two = vertex_colours(pts[:2], [(depth, colour, K, T), (depth, green, K, T)], trunc=0.08)
+    np.testing.assert_allclose(two, [[0.5, 0.5, 0], [0, 0.5, 0.5]], atol=1e-9)
+    # a mask keeps a view from colouring a point
+    one = vertex_colours(pts[:2], [(depth, colour, K, T), (depth, green, K, T)], trunc=0.08,
+                         masks=lambda k: np.array([True, k == 0]))
+    np.testing.assert_allclose(one, [[0.5, 0.5, 0], [0, 0, 1]], atol=1e-9)
+
+
 def test_empty_depth_is_a_no_op():
     K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
     f = TSDFFusion(FusionParams(voxel_size=0.02, depth_max=5, weight_threshold=0.5), "cpu")
-    f.integrate(np.zeros((60, 80), np.float32), None, K, np.hstack([np.eye(3), np.zeros((3, 1))]))
-    f.integrate(np.full((60, 80), 9.0, np.float32), None, K, np.hstack([np.eye(3), np.zeros((3, 1))]))
+    f.integrate(np.zeros((60, 80), np.float32), K, np.hstack([np.eye(3), np.zeros((3, 1))]))
+    f.integrate(np.full((60, 80), 9.0, np.float32), K, np.hstack([np.eye(3), np.zeros((3, 1))]))
     assert len(f.mesh().vertices) == 0
 
 
@@ -65,7 +94,7 @@ def test_box_from_four_views():
     half, vs = 0.5, 0.02
     f = TSDFFusion(FusionParams(voxel_size=vs, depth_max=10, weight_threshold=0.5), "cpu")
     for T in _look_at_box_views():
-        f.integrate(_box_depth(K, T, 160, 120, half), None, K, T)
+        f.integrate(_box_depth(K, T, 160, 120, half), K, T)
     p = np.asarray(f.point_cloud().points)
     # every point lies on the cube's surface: max |coordinate| = half
     dist = np.abs(np.abs(p).max(1) - half)
