@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import math
 import shutil
 import time
 from dataclasses import dataclass
@@ -144,21 +145,39 @@ def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
     return order
 
 
+@nb.njit(cache=True, nogil=True)
+def _normal_sums(v, t, out):
+    for f in range(t.shape[0]):
+        a, b, c = t[f, 0], t[f, 1], t[f, 2]
+        e1x, e1y, e1z = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        e2x, e2y, e2z = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        for k in (a, b, c):
+            out[k, 0] += nx
+            out[k, 1] += ny
+            out[k, 2] += nz
+    for k in range(out.shape[0]):
+        n = math.sqrt(out[k, 0] * out[k, 0] + out[k, 1] * out[k, 1] + out[k, 2] * out[k, 2])
+        if n > 0:
+            out[k, 0] /= n
+            out[k, 1] /= n
+            out[k, 2] /= n
+        else:
+            out[k, 0] = out[k, 1] = out[k, 2] = 0.0
+
+
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(V, 3) unit vertex normals: the area-weighted sum of the normals of the triangles at
     each vertex, normalised (Open3D's rule), summed in triangle order so that the result
     does not depend on thread counts (Open3D's own differs between 1 and 2 threads)."""
-    v = np.asarray(vertices, np.float64)
-    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    v = np.ascontiguousarray(vertices, np.float64)
+    t = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
     out = np.zeros_like(v)
-    if not len(t):
-        return out
-    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    idx = t.reshape(-1)
-    for k in range(3):
-        out[:, k] = np.bincount(idx, weights=np.repeat(n[:, k], 3), minlength=len(v))
-    length = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+    if len(t):
+        _normal_sums(v, t, out)
+    return out
 
 
 def set_vertex_normals(mesh) -> None:
@@ -169,6 +188,71 @@ def set_vertex_normals(mesh) -> None:
                                                                     np.asarray(mesh.triangles)))
 
 
+@dataclass
+class MeshArrays:
+    """A triangle mesh as arrays (fusion frame, scene units).
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64.
+    colors : (V, 3) float64 RGB in [0, 1], or None.
+    triangles : (F, 3) int64 vertex indices.
+    normals : (V, 3) float64 unit vertex normals, or None.
+    """
+
+    vertices: np.ndarray
+    colors: Optional[np.ndarray]
+    triangles: np.ndarray
+    normals: Optional[np.ndarray] = None
+
+    def to_legacy(self):
+        """The legacy ``open3d.geometry.TriangleMesh``."""
+        import open3d as o3d
+
+        out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices),
+                                        o3d.utility.Vector3iVector(self.triangles.astype(np.int32)))
+        if self.colors is not None:
+            out.vertex_colors = o3d.utility.Vector3dVector(self.colors)
+        if self.normals is not None:
+            out.vertex_normals = o3d.utility.Vector3dVector(self.normals)
+        return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _triangle_keys(rank, t):
+    """(F,) int64 key of each triangle after renumbering its vertices by ``rank`` and
+    rotating it to start at its smallest index (orientation kept): 21 bits per index."""
+    out = np.empty(t.shape[0], np.int64)
+    for f in range(t.shape[0]):
+        a, b, c = rank[t[f, 0]], rank[t[f, 1]], rank[t[f, 2]]
+        if b < a and b <= c:
+            a, b, c = b, c, a
+        elif c < a and c < b:
+            a, b, c = c, a, b
+        out[f] = (a << 42) | (b << 21) | c
+    return out
+
+
+def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
+    """``(v, c, t)`` with the vertices sorted by position, then colour, and the triangles
+    rotated to start at their smallest index (orientation kept) and sorted."""
+    order = _position_colour_order(v, c if c is not None else np.zeros((len(v), 0)))
+    rank = np.empty(len(v), dtype=np.int64)
+    rank[order] = np.arange(len(v))
+    if not len(t):
+        t = np.zeros((0, 3), np.int64)
+    elif len(v) < 1 << 21:  # one int64 key per triangle sorts faster than a lexsort
+        key = np.sort(_triangle_keys(rank, np.ascontiguousarray(t, dtype=np.int64)))
+        t = np.stack([key >> 42, (key >> 21) & ((1 << 21) - 1), key & ((1 << 21) - 1)], axis=1)
+    else:
+        t = rank[t]
+        shift = np.argmin(t, axis=1)
+        rows = np.arange(len(t))
+        t = np.stack([t[rows, (shift + k) % 3] for k in range(3)], axis=1)
+        t = t[np.lexsort(t.T[::-1])]
+    return v[order], (c[order] if c is not None else None), t
+
+
 def canonical_mesh(mesh):
     """The same mesh with vertices and triangles in a fixed order.
 
@@ -176,24 +260,10 @@ def canonical_mesh(mesh):
     to run; sorting them (by position, then colour) and the triangles makes the
     output files identical for identical input.
     """
-    import open3d as o3d
-
     v = np.asarray(mesh.vertices)
-    c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
-    t = np.asarray(mesh.triangles)
-    order = _position_colour_order(v, c)
-    rank = np.empty(len(v), dtype=np.int64)
-    rank[order] = np.arange(len(v))
-    t = rank[t] if len(t) else t.reshape(0, 3)
-    # rotate each triangle to start at its smallest index (keeps orientation), then sort
-    shift = np.argmin(t, axis=1) if len(t) else np.zeros(0, int)
-    t = np.stack([t[np.arange(len(t)), (shift + k) % 3] for k in range(3)], axis=1) if len(t) else t
-    t = t[np.lexsort(t.T[::-1])] if len(t) else t
-    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[order]),
-                                    o3d.utility.Vector3iVector(t.astype(np.int32)))
-    if c.shape[1]:
-        out.vertex_colors = o3d.utility.Vector3dVector(c[order])
-    return out
+    c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
+    v, c, t = canonical_arrays(v, c, np.asarray(mesh.triangles).reshape(-1, 3))
+    return MeshArrays(v, c, t).to_legacy()
 
 
 #: camera centres farther than this from the world origin (output units) make fusion
@@ -386,31 +456,34 @@ class TSDFFusion:
         self.grid.integrate(coords, d_img, intr, extr, 1.0, p.depth_max, p.trunc_voxels)
         self.n_integrated += 1
 
+    def mesh_arrays(self, weight_threshold: Optional[float] = None,
+                    colorize: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> MeshArrays:
+        """Marching-cubes surface as :class:`MeshArrays` in canonical order (see
+        :func:`canonical_mesh`), with vertex normals, and colours where ``colorize`` is
+        given: ``colorize((V, 3) vertices)`` returns their (V, 3) RGB in [0, 1] (e.g.
+        :func:`vertex_colours`)."""
+        wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
+        v, t = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+        if self.n_integrated:  # Open3D aborts on an empty grid
+            try:
+                tm = self.grid.extract_triangle_mesh(weight_threshold=wt).cpu()
+                v = tm.vertex.positions.numpy().astype(np.float64)
+                t = tm.triangle.indices.numpy().astype(np.int64).reshape(-1, 3)
+            except RuntimeError as exc:
+                # Open3D 0.20 fails on a grid without colours whose surface is empty (it
+                # sets an empty colour tensor): that is an empty mesh
+                if "SetVertexColors" not in str(exc):
+                    raise
+        if not len(v):
+            logger.info("no surface has a TSDF weight above %.3g: the mesh (of this grid or tile) is empty", wt)
+        c = colorize(v) if colorize is not None and len(v) else None
+        v, c, t = canonical_arrays(v, c, t)
+        return MeshArrays(v, c, t, vertex_normals(v, t))
+
     def mesh(self, weight_threshold: Optional[float] = None,
              colorize: Optional[Callable[[np.ndarray], np.ndarray]] = None):
-        """Marching-cubes surface (legacy ``open3d.geometry.TriangleMesh``) with vertex
-        normals, and colours where ``colorize`` is given: ``colorize((V, 3) vertices)``
-        returns their (V, 3) RGB in [0, 1] (e.g. :func:`vertex_colours`)."""
-        import open3d as o3d
-
-        wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
-        if self.n_integrated == 0:  # Open3D aborts on an empty grid
-            return o3d.geometry.TriangleMesh()
-        try:
-            raw = self.grid.extract_triangle_mesh(weight_threshold=wt).to_legacy()
-        except RuntimeError as exc:
-            # Open3D 0.20 fails on a grid without colours whose surface is empty (it sets
-            # an empty colour tensor): that is an empty mesh
-            if "SetVertexColors" not in str(exc):
-                raise
-            raw = o3d.geometry.TriangleMesh()
-        if colorize is not None and len(raw.vertices):
-            raw.vertex_colors = o3d.utility.Vector3dVector(colorize(np.asarray(raw.vertices)))
-        mesh = canonical_mesh(raw)
-        if len(mesh.vertices) == 0:
-            logger.info("no surface has a TSDF weight above %.3g: the mesh (of this grid or tile) is empty", wt)
-        set_vertex_normals(mesh)
-        return mesh
+        """:meth:`mesh_arrays` as a legacy ``open3d.geometry.TriangleMesh``."""
+        return self.mesh_arrays(weight_threshold, colorize).to_legacy()
 
     def point_cloud(self, weight_threshold: Optional[float] = None, mesh=None):
         """Surface points (legacy ``open3d.geometry.PointCloud``) with normals (and the
@@ -424,15 +497,16 @@ class TSDFFusion:
 
 
 @nb.njit(cache=True, nogil=True)
-def _accumulate_colours(V, mask, depth, color, K, R, t, trunc, sums, counts, best_err, best_col):
-    """Adds one view's colour to the vertices it sees: a vertex (fusion frame) is seen when
+def _accumulate_colours(V, sel, member, depth, color, K, R, t, trunc, sums, counts, best_err, best_col):
+    """Adds one view's colour to the vertices it may colour (``member[sel[n]]``, ``sel[n]``
+    >= 0) and sees: a vertex (fusion frame) is seen when
     it projects into the image in front of the camera and the depth at its pixel is
     within ``trunc`` of its own z; the colour is sampled bilinearly (pixel centres at
     +0.5, COLMAP's convention). Vertices outside that band keep the sample of the view
     whose depth came closest (``best_*``), the fallback of a vertex no view sees."""
     H, W = depth.shape
     for n in range(V.shape[0]):
-        if not mask[n]:
+        if sel[n] < 0 or not member[sel[n]]:
             continue
         x = R[0, 0] * V[n, 0] + R[0, 1] * V[n, 1] + R[0, 2] * V[n, 2] + t[0]
         y = R[1, 0] * V[n, 0] + R[1, 1] * V[n, 1] + R[1, 2] * V[n, 2] + t[1]
@@ -490,19 +564,29 @@ def vertex_colours(vertices: np.ndarray, views, trunc: float,
     where no view has the point in its image.
     """
     V = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if masks is None:
+        sel, every = np.zeros(len(V), np.int64), np.ones(1, bool)
+        return _colour_views(V, ((d, c, K, T, every) for d, c, K, T in views), trunc, sel)
+    sel = np.arange(len(V), dtype=np.int64)
+    return _colour_views(V, ((d, c, K, T, np.asarray(masks(k), bool)) for k, (d, c, K, T) in enumerate(views)),
+                         trunc, sel)
+
+
+def _colour_views(V: np.ndarray, views, trunc: float, sel: np.ndarray) -> np.ndarray:
+    """:func:`vertex_colours` with view k colouring vertex n where ``member_k[sel[n]]``
+    (``sel[n]`` >= 0); ``views`` yields ``(depth, colour, K, T, member_k)``."""
     sums = np.zeros((len(V), 3))
     counts = np.zeros(len(V))
     best_err = np.full(len(V), np.inf)
     best_col = np.full((len(V), 3), 0.5)
-    every = np.ones(len(V), bool)
-    for k, (depth, colour, K, T) in enumerate(views):
+    for depth, colour, K, T, member in views:
         if colour is None:
             continue
         T = np.asarray(T, dtype=np.float64)
-        _accumulate_colours(V, every if masks is None else masks(k),
-                            np.ascontiguousarray(depth, dtype=np.float32), np.ascontiguousarray(colour),
-                            np.asarray(K, dtype=np.float64), np.ascontiguousarray(T[:, :3]),
-                            np.ascontiguousarray(T[:, 3]), float(trunc), sums, counts, best_err, best_col)
+        _accumulate_colours(V, sel, member, np.ascontiguousarray(depth, dtype=np.float32),
+                            np.ascontiguousarray(colour), np.asarray(K, dtype=np.float64),
+                            np.ascontiguousarray(T[:, :3]), np.ascontiguousarray(T[:, 3]), float(trunc),
+                            sums, counts, best_err, best_col)
     seen = counts > 0
     out = best_col
     out[seen] = sums[seen] / counts[seen, None]
@@ -861,12 +945,6 @@ class _Scratch:
             shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    v = np.asarray(mesh.vertices)
-    c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
-    return v, c, np.asarray(mesh.triangles).reshape(-1, 3)
-
-
 @dataclass
 class TilePart:
     """A tile's share of the surface: the vertices it owns (those in its core box, which
@@ -891,10 +969,10 @@ class TilePart:
     boundary: np.ndarray
 
 
-def tile_part(mesh, lo: np.ndarray, hi: np.ndarray, voxel: float, with_faces: bool = True) -> TilePart:
-    """Cut a tile's mesh (legacy, with normals) to its core ``[lo, hi)`` (fusion frame)."""
-    v, c, t = _mesh_arrays(mesh)
-    n = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else np.zeros_like(v)
+def tile_part(mesh: MeshArrays, lo: np.ndarray, hi: np.ndarray, voxel: float, with_faces: bool = True) -> TilePart:
+    """Cut a tile's mesh to its core ``[lo, hi)`` (fusion frame)."""
+    v, c, t = mesh.vertices, mesh.colors, mesh.triangles
+    n = mesh.normals if mesh.normals is not None else np.zeros_like(v)
     own = np.all((v >= lo) & (v < hi), axis=1)
     index = np.full(len(v), -1, np.int64)
     index[own] = np.arange(int(own.sum()))
@@ -911,7 +989,7 @@ def tile_part(mesh, lo: np.ndarray, hi: np.ndarray, voxel: float, with_faces: bo
         foreign = v[outside]
     vo = v[own]
     boundary = np.any((vo - lo < voxel) | (hi - vo <= voxel), axis=1)
-    return TilePart(vertices=vo, normals=n[own], colors=c[own] if c.shape[1] else None, faces=faces,
+    return TilePart(vertices=vo, normals=n[own], colors=c[own] if c is not None else None, faces=faces,
                     foreign=foreign, boundary=boundary)
 
 
@@ -1046,21 +1124,25 @@ def _tile_colours(ctx: _TileContext, task: TileTask, vertices: np.ndarray) -> np
     keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
     vkeys = _block_keys(vb)
     at = np.clip(np.searchsorted(keys, vkeys), 0, max(len(keys) - 1, 0))
-    known = (keys[at] == vkeys) if len(keys) else np.zeros(len(vkeys), bool)
-
-    def masks(k):
-        member = np.zeros(len(keys), bool)
-        member[np.searchsorted(keys, view_keys[k])] = True
-        return known & member[at]
+    if len(keys):
+        at[keys[at] != vkeys] = -1
+    else:
+        at[:] = -1
 
     def views():
-        for i, K, T, _, _ in task.views:
+        for (i, K, T, _, _), own_keys in zip(task.views, view_keys):
+            colour = ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None
+            if colour is None:
+                continue
             depth = ctx.scratch.get(f"{i}")
             if ctx.scratch.has(f"{i}.twice"):
                 depth = np.where(depth > 0, depth, ctx.scratch.get(f"{i}.twice"))
-            yield depth, ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None, K, T
+            member = np.zeros(len(keys), bool)
+            member[np.searchsorted(keys, own_keys)] = True
+            yield depth, colour, K, T, member
 
-    return vertex_colours(vertices, views(), params.trunc_voxels * params.voxel_size, masks)
+    return _colour_views(np.ascontiguousarray(vertices, dtype=np.float64), views(),
+                         params.trunc_voxels * params.voxel_size, at)
 
 
 def fuse_tile(ctx: _TileContext, task: TileTask):
@@ -1075,9 +1157,9 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
                 tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), K, T, b)
     t1 = time.perf_counter()
     coloured = any(ctx.scratch.has(f"{e[0]}.color") for e in task.views)
-    mesh = tsdf.mesh(colorize=functools.partial(_tile_colours, ctx, task) if coloured else None)
+    mesh = tsdf.mesh_arrays(colorize=functools.partial(_tile_colours, ctx, task) if coloured else None)
     if task.mode == "mesh":
-        out = mesh
+        out = mesh.to_legacy()
     else:
         side = task.tile_blocks * ctx.params.block_resolution * ctx.params.voxel_size
         out = tile_part(mesh, task.tile * side, (task.tile + 1) * side, ctx.params.voxel_size,
