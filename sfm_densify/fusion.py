@@ -19,6 +19,8 @@ import logging
 import math
 import shutil
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -1229,24 +1231,43 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     probe = TSDFFusion(params, device=device, block_count=1)
     view_blocks: list[tuple[np.ndarray, Optional[np.ndarray]]] = []
     try:
-        for i, view in enumerate(tqdm(views, desc="fusion checks", unit="view", disable=not progress)):
-            depth = cache.get(view.name)
-            t1 = time.perf_counter()
-            nb = [(cache.get(n), by_name[n].K, by_name[n].cam_from_world)
-                  for n in neighbours.get(view.name, []) if n in by_name]
-            checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
-                                 score=load_score(view.name) if load_score else None,
-                                 angle_centers=(angle_centers or {}).get(view.name))
+        # one thread reads the next view's colour and one writes the finished maps, while this
+        # one checks: decoding, PNG encoding and file writes overlap the checks
+        io_threads = ThreadPoolExecutor(2, thread_name_prefix="fusion-io")
+        writes: deque = deque()
+
+        def store(i: int, name: str, checked: ViewCheck, colour) -> None:
             if write_confidence is not None:
-                write_confidence(view.name, checked.confidence)
-            stats[view.name] = checked.stats
-            t_check += time.perf_counter() - t1
+                write_confidence(name, checked.confidence)
             scratch.put(f"{i}", checked.depth)
             scratch.put(f"{i}.twice", checked.twice)
-            scratch.put(f"{i}.color", load_color(view.name))
-            view_blocks.append((probe.block_coordinates(checked.depth, view.K, view.cam_from_world),
-                                None if checked.twice is None else
-                                probe.block_coordinates(checked.twice, view.K, view.cam_from_world)))
+            scratch.put(f"{i}.color", colour)
+
+        try:
+            colour_next = io_threads.submit(load_color, views[0].name) if views else None
+            for i, view in enumerate(tqdm(views, desc="fusion checks", unit="view", disable=not progress)):
+                colour_now = colour_next
+                if i + 1 < len(views):
+                    colour_next = io_threads.submit(load_color, views[i + 1].name)
+                depth = cache.get(view.name)
+                t1 = time.perf_counter()
+                nb = [(cache.get(n), by_name[n].K, by_name[n].cam_from_world)
+                      for n in neighbours.get(view.name, []) if n in by_name]
+                checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
+                                     score=load_score(view.name) if load_score else None,
+                                     angle_centers=(angle_centers or {}).get(view.name))
+                stats[view.name] = checked.stats
+                t_check += time.perf_counter() - t1
+                while len(writes) >= 2:  # bounds the maps held for writing
+                    writes.popleft().result()
+                writes.append(io_threads.submit(store, i, view.name, checked, colour_now.result()))
+                view_blocks.append((probe.block_coordinates(checked.depth, view.K, view.cam_from_world),
+                                    None if checked.twice is None else
+                                    probe.block_coordinates(checked.twice, view.K, view.cam_from_world)))
+            while writes:
+                writes.popleft().result()
+        finally:
+            io_threads.shutdown(wait=True, cancel_futures=True)
         t_pass1 = time.perf_counter() - t0
         all_keys = np.unique(np.concatenate([_block_keys(b) for pair in view_blocks for b in pair
                                              if b is not None] or [np.zeros(0, np.int64)]))
