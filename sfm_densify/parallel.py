@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -83,7 +84,18 @@ class JobFailed:
 _WORKER_STATE: dict = {}
 
 
+def _exit_with_parent(parent: int) -> None:
+    # a worker whose coordinator was killed (kill -9) would wait on its job queue for ever,
+    # holding its memory: it exits once it has been handed to another parent
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
 def _init_worker(setup: Callable[[], Any], threads: int) -> None:
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True,
+                     name="exit-with-parent").start()
     limit_threads(threads)
     try:
         _WORKER_STATE["context"] = setup()

@@ -509,6 +509,19 @@ def _wait_for(pred, timeout=120):
     return False
 
 
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (Linux /proc; empty elsewhere)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
 def _outputs(out):
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
             if p.is_file() and ".sfm-densify" not in p.parts and p.suffix in (".npy", ".ply")}
@@ -553,9 +566,15 @@ def test_kill_9_with_worker_processes_then_resume(slow_project, clean_run, tmp_p
     args = [*CLI, "run", slow_project.sparse_dir, slow_project.image_dir, out, "--no-progress"]
     proc = subprocess.Popen(args + ["--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ok = _wait_for(lambda: len(list((out / "depth").glob("*.npy"))) >= 2 if (out / "depth").exists() else False)
+    workers = _children(proc.pid)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert ok, "the run finished before it could be interrupted"
+    # the orphaned workers exit by themselves (they used to wait on their queue for ever)
+    if Path("/proc").is_dir():
+        assert len(workers) >= 2
+        assert _wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in workers), timeout=20), \
+            "worker processes outlived their killed coordinator"
     r = subprocess.run(args + ["--workers", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert " resumed)" in r.stdout and "(0 skipped, 0 resumed)" not in r.stdout
