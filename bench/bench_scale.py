@@ -10,7 +10,10 @@ Scenes (built offline and deterministically, nothing downloaded):
 
 Every run is a fresh process (``python bench/bench_scale.py run ...``) that reports its
 import time apart from the densify wall time, the per-stage timings from
-``report.json``, and its peak RSS (the coordinating process, and the largest worker).
+``report.json``, its peak RSS (the coordinating process, and the largest worker), and
+the machine-wide peak: the largest sum over the process tree of the proportional set
+size (PSS, from ``/proc/PID/smaps_rollup`` every 0.25 s), which counts pages that the
+processes share (libraries) once, where a sum of RSS would count them in every process.
 The baseline is the same runner importing the package from another checkout
 (``--baseline DIR``, e.g. a ``git worktree`` of the commit before the change), on the
 same scenes, in the same invocation.
@@ -76,17 +79,74 @@ def run_one(args) -> None:
 # ---------------------------------------------------------------------------- driver
 
 
+def _tree_pss_mb(root: int) -> float:
+    """Proportional set size (MB) summed over a process and its descendants (Linux): the
+    memory they hold together, shared library pages counted once."""
+    parent = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    tree, frontier = {root}, [root]
+    while frontier:
+        kids = [q for q, pp in parent.items() if pp in frontier and q not in tree]
+        tree.update(kids)
+        frontier = kids
+    total = 0.0
+    for q in tree:
+        try:
+            for line in Path(f"/proc/{q}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1]) / 1024
+                    break
+        except OSError:
+            continue
+    return total
+
+
+class _PssSampler:
+    """Samples :func:`_tree_pss_mb` of a process every 0.25 s on a thread; ``peak`` is the
+    largest sum seen (0 where /proc is missing)."""
+
+    def __init__(self, pid: int):
+        import threading
+
+        self.pid, self.peak, self._stop = pid, 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            if Path("/proc").is_dir():
+                self.peak = max(self.peak, _tree_pss_mb(self.pid))
+            self._stop.wait(0.25)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return self.peak
+
+
 def launch(code_dir: Path, project: Path, out: Path, preset: str, options: dict, timeout: float) -> dict:
     env = dict(os.environ, PYTHONPATH=str(code_dir))
     cmd = [sys.executable, str(HERE / "bench_scale.py"), "run", "--project", str(project), "--out", str(out),
            "--preset", preset, "--options", json.dumps(options)]
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=str(HERE))
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-    if p.returncode != 0 or not lines:
-        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1], "process_s": time.perf_counter() - t0}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(HERE))
+    sampler = _PssSampler(proc.pid)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        machine_mb = sampler.stop()
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        return {"error": (stderr.strip().splitlines() or ["?"])[-1], "process_s": time.perf_counter() - t0}
     r = json.loads(lines[-1][len("RESULT "):])
     r["process_s"] = time.perf_counter() - t0
+    r["tree_pss_mb"] = machine_mb
     return r
 
 
@@ -105,9 +165,9 @@ def fmt_row(label: str, r: dict, base: dict | None) -> str:
     ratio = ""
     if base and "error" not in base:
         ratio = f" ({base['wall_s'] / r['wall_s']:.2f}x)"
-    peak = max(r["rss_mb"], r["worker_rss_mb"])
     return (f"| {label} | {r['views']} | {r['wall_s']:.1f}{ratio} | {vps:.2f} | {r['import_s']:.1f} | "
-            f"{r['rss_mb']:.0f} / {r['worker_rss_mb']:.0f} | {peak:.0f} | {r['fused_points']} | {r['tiles']} |")
+            f"{r['rss_mb']:.0f} / {r['worker_rss_mb']:.0f} | {r.get('tree_pss_mb', 0):.0f} | {r['fused_points']} | "
+            f"{r['tiles']} |")
 
 
 def main(argv=None) -> int:
@@ -155,7 +215,7 @@ def main(argv=None) -> int:
             launch(code, warm, root / "out" / "warmup", preset, {}, args.timeout)
     results = {}
     header = ("| run | views | wall s (vs baseline) | views/s | import s | peak RSS MB coordinator / worker | "
-              "peak MB | fused points | tiles |\n|---|---|---|---|---|---|---|---|---|")
+              "machine peak MB (PSS of all processes) | fused points | tiles |\n|---|---|---|---|---|---|---|---|---|")
     rows = []
     for n, project in projects.items():
         for preset in [p for p in args.presets.split(",") if p]:

@@ -1097,10 +1097,11 @@ class TileTask:
 
 class _TileContext:
     """What a process that fuses tiles keeps between them: the settings, the scratch maps
-    and one grid, cleared and reused while it is large enough."""
+    and (``keep_grid``) one grid, cleared and reused while it is large enough. A Dask
+    worker keeps no grid: its context outlives the run until the next one."""
 
-    def __init__(self, params: FusionParams, device: str, scratch: "_Scratch"):
-        self.params, self.device, self.scratch = params, device, scratch
+    def __init__(self, params: FusionParams, device: str, scratch: "_Scratch", keep_grid: bool = True):
+        self.params, self.device, self.scratch, self.keep_grid = params, device, scratch, keep_grid
         self.grid: Optional[TSDFFusion] = None
 
     def empty_grid(self, n_blocks: int, grid_blocks: int = 0) -> TSDFFusion:
@@ -1160,6 +1161,8 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     t1 = time.perf_counter()
     coloured = any(ctx.scratch.has(f"{e[0]}.color") for e in task.views)
     mesh = tsdf.mesh_arrays(colorize=functools.partial(_tile_colours, ctx, task) if coloured else None)
+    if not ctx.keep_grid:
+        ctx.grid = None
     if task.mode == "mesh":
         out = mesh.to_legacy()
     else:
@@ -1311,7 +1314,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         if scratch.folder is None:
             n_workers = 1
         runner = contextlib.closing(run_ordered(fuse_tile, tasks(),
-                                                setup=functools.partial(_TileContext, params, device, scratch),
+                                                setup=functools.partial(_TileContext, params, device, scratch,
+                                                                  keep_grid=client is None),
                                                 workers=n_workers, threads=threads,
                                                 client=client if tiled else None))
         with runner as results:  # the workers stop before the scratch folder goes

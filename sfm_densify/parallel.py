@@ -19,6 +19,7 @@ written: results travel back in memory and the coordinator writes them.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import threading
@@ -94,6 +95,9 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _init_worker(setup: Callable[[], Any], threads: int) -> None:
+    # the context (a tile's TSDF grid, say) is released before the interpreter ends:
+    # Open3D reports memory still held at exit as leaks on stderr
+    atexit.register(_WORKER_STATE.clear)
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True,
                      name="exit-with-parent").start()
     limit_threads(threads)

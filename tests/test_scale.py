@@ -143,8 +143,21 @@ def test_tiled_fusion_equals_one_grid(tiny_example, tmp_path):
     assert np.array_equal(_faces_by_position(m1), _faces_by_position(m2))
 
 
-def test_tile_assembler_in_memory_equals_one_grid(tiny_example, tmp_path):
-    """fuse_views without a sink welds the tiles in memory: the one grid's mesh, byte for byte."""
+def test_worker_contexts_are_released_before_the_workers_exit(capfd):
+    """A worker's context (a tile worker's reused grid) is released before its process
+    ends: Open3D reports memory still held at exit as leaks on stderr."""
+    from sfm_densify.parallel import run_ordered
+
+    out = [r for _, r in run_ordered(hw.grid_capacity, [(True, j) for j in range(4)], setup=hw.grid_context,
+                                     workers=2)]
+    assert out == [64, 65, 66, 67]
+    captured = capfd.readouterr()
+    assert "Memory Statistics" not in captured.out + captured.err
+
+
+def test_tile_assembler_in_memory_equals_one_grid(tiny_example, tmp_path, capfd):
+    """fuse_views without a sink welds the tiles in memory: the one grid's mesh, colours
+    included, byte for byte; the tile workers leave nothing on stderr."""
     import sfm_densify.fusion as F
 
     from sfm_densify.export import mesh_ply
@@ -157,12 +170,18 @@ def test_tile_assembler_in_memory_equals_one_grid(tiny_example, tmp_path):
     p = json.loads((one / "report.json").read_text())["fusion"]["params"]
     params = F.FusionParams(voxel_size=p["voxel_size"], depth_max=p["depth_max"])
     views = [F.FusionView(n, np.array(c["K"]), np.array(c["cam_from_world"])) for n, c in cams.items()]
-    kw = dict(load_depth=lambda n: np.load(one / "depth" / f"{n}.npy"), load_color=lambda n: None,
-              neighbours={}, progress=False)
+    from sfm_densify.imageio import read_rgb
+
+    kw = dict(load_depth=lambda n: np.load(one / "depth" / f"{n}.npy"),
+              load_color=lambda n: read_rgb(tiny_example.image_dir / n), neighbours={}, progress=False)
     grid = F.fuse_views(views, params, **kw)
+    capfd.readouterr()
     tiled = F.fuse_views(views, params, tile_voxels=32, scratch_dir=tmp_path / "scratch", workers=2, **kw)
     assert tiled.tiles > 4 and grid.tiles == 1
+    assert grid.mesh.has_vertex_colors() and np.asarray(grid.mesh.vertex_colors).std() > 0.05
     assert mesh_ply(grid.mesh) == mesh_ply(tiled.mesh)
+    captured = capfd.readouterr()
+    assert "Memory Statistics" not in captured.out + captured.err
 
 
 def test_dask_cluster_equals_local_run(street, tmp_path):

@@ -25,3 +25,14 @@ def thread_counts(ctx, job):
 def failing_setup():
     """A worker setup that fails (as a model that cannot load would)."""
     raise RuntimeError("cannot load the model")
+
+
+def grid_context():
+    """A worker context holding an Open3D grid (as a tile worker's reused grid)."""
+    from sfm_densify.fusion import FusionParams, TSDFFusion
+
+    return TSDFFusion(FusionParams(voxel_size=0.01), device="cpu", block_count=64)
+
+
+def grid_capacity(ctx, job):
+    return ctx.capacity + job
