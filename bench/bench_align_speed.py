@@ -10,6 +10,13 @@ Prints three tables:
    per view, and ``scipy.sparse.linalg.spsolve`` on the same assembled system in the
    same run, with the ratio; pyamg (smoothed aggregation + CG) for comparison.
 3. Growth: the same at 960x1280.
+4. Real priors (issue 11): each real LDCM sample of ../shared/data/rgbd (ldcm_sample_1,
+   2, 3, 5), its prior an affine map of the true disparity (holes filled), blurred
+   (sigma 2 px), with 2% multiplicative noise, and 1,000 random points of its ground
+   truth: median wall time of ``poisson_align`` (default rtol; each call after other
+   arrays were made and freed, as in the pipeline), its iterations, the worst |log
+   depth| difference to the direct solve, and the same solve allocating fresh arrays on
+   every call (as before the per-thread buffers), in the same run.
 
 The view is ``ldcm_sample_1`` of ../shared/data/rgbd when present (ground truth +
 image), otherwise a synthetic scene; the prior is the ground truth bent by a smooth
@@ -232,6 +239,64 @@ def print_speed(rows):
           " + CG to 1e-6; max|dr|: largest difference of the log corrections)")
 
 
+def real_prior_case(data: Path, k: int, n: int = 1000):
+    """(prior, sparse depth) of ldcm_sample_k: the issue's realistic relative prior."""
+    import cv2
+    from scipy import ndimage
+
+    gt = np.load(data / f"ldcm_sample_{k}" / "gt_depth.npy").astype(np.float64)
+    rng = np.random.default_rng(k)
+    ok = np.isfinite(gt) & (gt > 0)
+    disp = np.where(ok, 1.0 / np.where(ok, gt, 1.0), 0.0)
+    idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+    rel = cv2.GaussianBlur(3.0 * disp[tuple(idx)] + 0.1, (0, 0), 2.0)
+    rel *= 1 + 0.02 * rng.standard_normal(rel.shape)
+    s = np.zeros_like(gt)
+    pick = rng.choice(np.flatnonzero(ok), n, replace=False)
+    s.flat[pick] = gt.flat[pick]
+    return 1.0 / rel, s
+
+
+def _timed_between_other_work(fn, repeat: int) -> float:
+    """Median wall time of ``fn``, each call after 60 MB of other arrays made and freed (as
+    the other stages of a view do): freed memory then goes back to the system, and a
+    solver that allocates afresh pays page faults, as it does inside the pipeline."""
+    ts = []
+    for _ in range(repeat):
+        other = np.ones(7_500_000)
+        other += 1.0
+        del other
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def real_prior_table(data: Path, repeat: int) -> None:
+    from sfm_densify.align import poisson as P
+
+    print(f"{'sample':<16}{'size':>9}{'points':>7}{'median ms':>10}{'iters':>6}{'max|dlog|':>11}"
+          f"{'fresh arrays ms':>16}{'ratio':>7}")
+    for k in (1, 2, 3, 5):
+        if not (data / f"ldcm_sample_{k}" / "gt_depth.npy").exists():
+            print(f"ldcm_sample_{k}: not found, skipped")
+            continue
+        prior, s = real_prior_case(data, k)
+        out, info = poisson_align(prior, s, return_info=True)
+        ref = poisson_align(prior, s, solver="direct")
+        dl = logdiff(out, ref)
+        t_new = _timed_between_other_work(lambda: poisson_align(prior, s), repeat)
+
+        def fresh():  # the same call with new arrays each time (the buffers of 61c4c47)
+            P._local.held = None
+            poisson_align(prior, s)
+
+        t_fresh = _timed_between_other_work(fresh, repeat)
+        print(f"ldcm_sample_{k:<4}{prior.shape[0]:>5}x{prior.shape[1]:<4}{int((s > 0).sum()):>7}{t_new * 1e3:>10.1f}"
+              f"{info['iterations']:>6}{dl:>11.1e}{t_fresh * 1e3:>16.1f}{t_fresh / t_new:>7.2f}x")
+    print("(goal of issue 11: <= 20 ms per view, within 1e-4 in log depth of the direct solve)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -262,6 +327,9 @@ def main():
     prior2 = make_prior(gt2)
     rows2 = speed_rows(gt2, img2, prior2, "960x1280", 3 if args.quick else 7, 1, use_pyamg=False)
     print_speed(rows2)
+
+    print("\n== Real priors: the real LDCM samples, realistic relative prior, 1,000 points ==")
+    real_prior_table(args.data, 5 if args.quick else 15)
     print(f"load average at end: {uptime()}")
 
 
