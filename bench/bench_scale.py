@@ -11,9 +11,10 @@ Scenes (built offline and deterministically, nothing downloaded):
 Every run is a fresh process (``python bench/bench_scale.py run ...``) that reports its
 import time apart from the densify wall time, the per-stage timings from
 ``report.json``, its peak RSS (the coordinating process, and the largest worker), and
-the machine-wide peak: the largest sum over the process tree of the proportional set
-size (PSS, from ``/proc/PID/smaps_rollup`` every 0.25 s), which counts pages that the
-processes share (libraries) once, where a sum of RSS would count them in every process.
+the machine-wide peak: the largest rise of the memory in use on the machine
+(MemTotal - MemAvailable, /proc/meminfo, every 0.25 s) over its value at the start,
+which holds every process of the run with shared pages (libraries) counted once, where
+a sum of RSS would count them in every process.
 The baseline is the same runner importing the package from another checkout
 (``--baseline DIR``, e.g. a ``git worktree`` of the commit before the change), on the
 same scenes, in the same invocation.
@@ -79,47 +80,35 @@ def run_one(args) -> None:
 # ---------------------------------------------------------------------------- driver
 
 
-def _tree_pss_mb(root: int) -> float:
-    """Proportional set size (MB) summed over a process and its descendants (Linux): the
-    memory they hold together, shared library pages counted once."""
-    parent = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            parent[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-    tree, frontier = {root}, [root]
-    while frontier:
-        kids = [q for q, pp in parent.items() if pp in frontier and q not in tree]
-        tree.update(kids)
-        frontier = kids
-    total = 0.0
-    for q in tree:
-        try:
-            for line in Path(f"/proc/{q}/smaps_rollup").read_text().splitlines():
-                if line.startswith("Pss:"):
-                    total += int(line.split()[1]) / 1024
-                    break
-        except OSError:
-            continue
-    return total
+def _used_mb() -> float:
+    """Memory in use on the machine (MB): MemTotal - MemAvailable of /proc/meminfo, which
+    leaves out the page cache the kernel can reclaim (the files a run writes)."""
+    info = {}
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        key, value = line.split(":", 1)
+        info[key] = int(value.split()[0])
+    return (info["MemTotal"] - info["MemAvailable"]) / 1024
 
 
-class _PssSampler:
-    """Samples :func:`_tree_pss_mb` of a process every 0.25 s on a thread; ``peak`` is the
-    largest sum seen (0 where /proc is missing)."""
+class _MemorySampler:
+    """The machine's peak memory in use above what it was at the start (MB), sampled from
+    /proc/meminfo every 0.25 s on a thread (reading it costs microseconds; summing the
+    processes' PSS instead took 60% of a core and slowed the runs it measured). It is
+    every process of the run together, with the pages they share counted once; other
+    jobs on the machine would add to it (none ran here). 0 where /proc is missing."""
 
-    def __init__(self, pid: int):
+    def __init__(self):
         import threading
 
-        self.pid, self.peak, self._stop = pid, 0.0, threading.Event()
+        self.ok = Path("/proc/meminfo").exists()
+        self.start = _used_mb() if self.ok else 0.0
+        self.peak, self._stop = 0.0, threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self):
-        while not self._stop.is_set():
-            if Path("/proc").is_dir():
-                self.peak = max(self.peak, _tree_pss_mb(self.pid))
+        while self.ok and not self._stop.is_set():
+            self.peak = max(self.peak, _used_mb() - self.start)
             self._stop.wait(0.25)
 
     def stop(self) -> float:
@@ -134,7 +123,7 @@ def launch(code_dir: Path, project: Path, out: Path, preset: str, options: dict,
            "--preset", preset, "--options", json.dumps(options)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(HERE))
-    sampler = _PssSampler(proc.pid)
+    sampler = _MemorySampler()
     try:
         stdout, stderr = proc.communicate(timeout=timeout)
     finally:
@@ -146,7 +135,7 @@ def launch(code_dir: Path, project: Path, out: Path, preset: str, options: dict,
         return {"error": (stderr.strip().splitlines() or ["?"])[-1], "process_s": time.perf_counter() - t0}
     r = json.loads(lines[-1][len("RESULT "):])
     r["process_s"] = time.perf_counter() - t0
-    r["tree_pss_mb"] = machine_mb
+    r["machine_mb"] = machine_mb
     return r
 
 
@@ -166,7 +155,7 @@ def fmt_row(label: str, r: dict, base: dict | None) -> str:
     if base and "error" not in base:
         ratio = f" ({base['wall_s'] / r['wall_s']:.2f}x)"
     return (f"| {label} | {r['views']} | {r['wall_s']:.1f}{ratio} | {vps:.2f} | {r['import_s']:.1f} | "
-            f"{r['rss_mb']:.0f} / {r['worker_rss_mb']:.0f} | {r.get('tree_pss_mb', 0):.0f} | {r['fused_points']} | "
+            f"{r['rss_mb']:.0f} / {r['worker_rss_mb']:.0f} | {r.get('machine_mb', 0):.0f} | {r['fused_points']} | "
             f"{r['tiles']} |")
 
 
@@ -215,7 +204,7 @@ def main(argv=None) -> int:
             launch(code, warm, root / "out" / "warmup", preset, {}, args.timeout)
     results = {}
     header = ("| run | views | wall s (vs baseline) | views/s | import s | peak RSS MB coordinator / worker | "
-              "machine peak MB (PSS of all processes) | fused points | tiles |\n|---|---|---|---|---|---|---|---|---|")
+              "machine peak MB (all processes) | fused points | tiles |\n|---|---|---|---|---|---|---|---|---|")
     rows = []
     for n, project in projects.items():
         for preset in [p for p in args.presets.split(",") if p]:
