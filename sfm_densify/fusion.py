@@ -223,10 +223,14 @@ class MeshArrays:
 @nb.njit(cache=True, nogil=True)
 def _triangle_keys(rank, t):
     """(F,) int64 key of each triangle after renumbering its vertices by ``rank`` and
-    rotating it to start at its smallest index (orientation kept): 21 bits per index."""
+    rotating it to start at its smallest index (orientation kept): 21 bits per index;
+    -1 for a triangle that renumbering made degenerate (two corners one vertex)."""
     out = np.empty(t.shape[0], np.int64)
     for f in range(t.shape[0]):
         a, b, c = rank[t[f, 0]], rank[t[f, 1]], rank[t[f, 2]]
+        if a == b or b == c or a == c:
+            out[f] = -1
+            continue
         if b < a and b <= c:
             a, b, c = b, c, a
         elif c < a and c < b:
@@ -236,23 +240,39 @@ def _triangle_keys(rank, t):
 
 
 def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
-    """``(v, c, t)`` with the vertices sorted by position, then colour, and the triangles
-    rotated to start at their smallest index (orientation kept) and sorted."""
-    order = _position_colour_order(v, c if c is not None else np.zeros((len(v), 0)))
+    """``(v, c, t)`` with the vertices sorted by position, then colour, vertices of equal
+    position and colour merged into one, and the triangles rotated to start at their
+    smallest index (orientation kept), sorted, those that merging made degenerate
+    dropped.
+
+    Marching cubes emits a few vertices twice (about 1 in 100,000, at block borders);
+    two equal vertices would be ordered by Open3D's own order, which varies with its
+    threads, so they are merged.
+    """
+    cc = c if c is not None else np.zeros((len(v), 0))
+    order = _position_colour_order(v, cc)
+    vs, cs = v[order], cc[order]
+    first = np.ones(len(v), bool)
+    if len(v):
+        first[1:] = np.any(vs[1:] != vs[:-1], axis=1) | np.any(cs[1:] != cs[:-1], axis=1)
     rank = np.empty(len(v), dtype=np.int64)
-    rank[order] = np.arange(len(v))
+    rank[order] = np.cumsum(first) - 1
+    v_out = vs[first]
+    c_out = cs[first] if c is not None else None
     if not len(t):
-        t = np.zeros((0, 3), np.int64)
-    elif len(v) < 1 << 21:  # one int64 key per triangle sorts faster than a lexsort
-        key = np.sort(_triangle_keys(rank, np.ascontiguousarray(t, dtype=np.int64)))
+        return v_out, c_out, np.zeros((0, 3), np.int64)
+    if len(v_out) < 1 << 21:  # one int64 key per triangle sorts faster than a lexsort
+        key = _triangle_keys(rank, np.ascontiguousarray(t, dtype=np.int64))
+        key = np.sort(key[key >= 0])
         t = np.stack([key >> 42, (key >> 21) & ((1 << 21) - 1), key & ((1 << 21) - 1)], axis=1)
     else:
         t = rank[t]
+        t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]
         shift = np.argmin(t, axis=1)
         rows = np.arange(len(t))
         t = np.stack([t[rows, (shift + k) % 3] for k in range(3)], axis=1)
         t = t[np.lexsort(t.T[::-1])]
-    return v[order], (c[order] if c is not None else None), t
+    return v_out, c_out, t
 
 
 def canonical_mesh(mesh):

@@ -153,3 +153,24 @@ def test_mesh_clean_and_decimation_keep_the_surface():
     # deterministic: the same input gives the same mesh
     again, _ = clean_mesh(sphere + frag, decimate_faces=2000, clean=True)
     np.testing.assert_array_equal(np.asarray(again.triangles), np.asarray(out.triangles))
+
+
+def test_canonical_arrays_merge_equal_vertices_whatever_their_order():
+    from sfm_densify.fusion import canonical_arrays
+
+    # vertices 1 and 3 are one point emitted twice (as marching cubes does at block borders)
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0]], float)
+    c = np.array([[0.1, 0, 0], [0.5, 0, 0], [0.2, 0, 0], [0.5, 0, 0], [0.9, 0, 0]])
+    t = np.array([[0, 1, 2], [3, 4, 2], [1, 3, 4]])  # the last one collapses when 1 and 3 merge
+    perm = np.array([4, 3, 2, 1, 0])
+    inv = np.argsort(perm)
+    a = canonical_arrays(v, c, t)
+    b = canonical_arrays(v[perm], c[perm], inv[t])
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    vo, co, to = a
+    assert len(vo) == 4 and len(to) == 2
+    # each triangle keeps its corners' positions and orientation (a rotation of its corners)
+    np.testing.assert_array_equal(vo[to[0]], v[[0, 1, 2]])
+    assert {tuple(map(tuple, vo[tt])) for tt in to} == {tuple(map(tuple, v[[0, 1, 2]])),
+                                                        tuple(map(tuple, v[[2, 3, 4]]))}
