@@ -1225,7 +1225,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         :data:`AUTO_TILE_VOXELS`. Each tile integrates only the views that reach it and only its own
         blocks (plus a margin of one block), so memory is bounded by the tile; the tile
         meshes are cut at the tile borders and welded, and equal the one-grid mesh.
-    max_blocks : the block budget of one grid (80 KiB per block of 16^3 voxels).
+    max_blocks : the block budget of one grid (32 KiB per block of 16^3 voxels: tsdf and weight).
     scratch_dir : folder for the checked depth maps between the passes (None: memory).
     tile_sink : with tiles, a :class:`TileAssembler` that receives each tile's part
         (streamed to files by the caller) instead of building the mesh and cloud in
