@@ -221,22 +221,23 @@ class MeshArrays:
 
 
 @nb.njit(cache=True, nogil=True)
-def _triangle_keys(rank, t):
-    """(F,) int64 key of each triangle after renumbering its vertices by ``rank`` and
-    rotating it to start at its smallest index (orientation kept): 21 bits per index;
-    -1 for a triangle that renumbering made degenerate (two corners one vertex)."""
-    out = np.empty(t.shape[0], np.int64)
+def _renumber_triangles(rank, t):
+    """Triangles with their vertices renumbered by ``rank`` and rotated to start at their
+    smallest index (orientation kept); those that renumbering made degenerate (two
+    corners one vertex) are dropped."""
+    out = np.empty_like(t)
+    n = 0
     for f in range(t.shape[0]):
         a, b, c = rank[t[f, 0]], rank[t[f, 1]], rank[t[f, 2]]
         if a == b or b == c or a == c:
-            out[f] = -1
             continue
         if b < a and b <= c:
             a, b, c = b, c, a
         elif c < a and c < b:
             a, b, c = c, a, b
-        out[f] = (a << 42) | (b << 21) | c
-    return out
+        out[n, 0], out[n, 1], out[n, 2] = a, b, c
+        n += 1
+    return out[:n]
 
 
 def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
@@ -261,16 +262,11 @@ def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
     c_out = cs[first] if c is not None else None
     if not len(t):
         return v_out, c_out, np.zeros((0, 3), np.int64)
+    t = _renumber_triangles(rank, np.ascontiguousarray(t, dtype=np.int64))
     if len(v_out) < 1 << 21:  # one int64 key per triangle sorts faster than a lexsort
-        key = _triangle_keys(rank, np.ascontiguousarray(t, dtype=np.int64))
-        key = np.sort(key[key >= 0])
+        key = np.sort((t[:, 0] << 42) | (t[:, 1] << 21) | t[:, 2])
         t = np.stack([key >> 42, (key >> 21) & ((1 << 21) - 1), key & ((1 << 21) - 1)], axis=1)
     else:
-        t = rank[t]
-        t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]
-        shift = np.argmin(t, axis=1)
-        rows = np.arange(len(t))
-        t = np.stack([t[rows, (shift + k) % 3] for k in range(3)], axis=1)
         t = t[np.lexsort(t.T[::-1])]
     return v_out, c_out, t
 
@@ -1102,14 +1098,13 @@ def assemble_in_memory(parts: list):
 class TileTask:
     """One tile of the fusion's second pass: its index (in tiles), the views that reach it
     as ``(index, K, cam_from_world, blocks, twice blocks)`` with the blocks already
-    limited to the tile, its block count, and what to return: ``mode`` "mesh" (one grid:
+    limited to the tile, and what to return: ``mode`` "mesh" (one grid:
     the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces),
     and the block count of the largest tile (``grid_blocks``), the size of the grid that a
     process keeps for its tiles."""
 
     tile: np.ndarray
     tile_blocks: int
-    n_blocks: int
     views: list
     mode: str
     grid_blocks: int = 0  # the largest tile's block count: a reused grid is made that large
@@ -1136,15 +1131,20 @@ class _TileContext:
         return self.grid
 
 
-def _tile_colours(ctx: _TileContext, task: TileTask, vertices: np.ndarray) -> np.ndarray:
+def _view_block_keys(task: TileTask) -> list[np.ndarray]:
+    """Per view of the tile, the sorted unique keys of the blocks it is integrated into."""
+    return [np.unique(np.concatenate([_block_keys(b) for b in e[3:] if b is not None] or [np.zeros(0, np.int64)]))
+            for e in task.views]
+
+
+def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray], keys: np.ndarray,
+                  vertices: np.ndarray) -> np.ndarray:
     """:func:`vertex_colours` of a tile's vertices from its views, each view colouring only
-    the vertices in the TSDF blocks it was integrated into: so a vertex gets the same
-    colour in any tiling (its block's views are all members of the tile that owns it)."""
+    the vertices in the TSDF blocks it was integrated into (``view_keys``; ``keys``, their
+    union): so a vertex gets the same colour in any tiling (its block's views are all
+    members of the tile that owns it)."""
     params = ctx.params
     vb = np.floor(vertices / (params.voxel_size * params.block_resolution)).astype(np.int64)
-    view_keys = [np.unique(np.concatenate([_block_keys(b) for b in e[3:] if b is not None] or
-                                          [np.zeros(0, np.int64)])) for e in task.views]
-    keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
     vkeys = _block_keys(vb)
     at = np.clip(np.searchsorted(keys, vkeys), 0, max(len(keys) - 1, 0))
     if len(keys):
@@ -1173,14 +1173,17 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     this process or as a Dask task (the checked depth maps are then read from a scratch
     folder every worker sees). Returns ``(result, seconds)``."""
     t0 = time.perf_counter()
-    tsdf = ctx.empty_grid(task.n_blocks, task.grid_blocks)
+    view_keys = _view_block_keys(task)
+    keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
+    tsdf = ctx.empty_grid(len(keys), task.grid_blocks)
     for i, K, T, blocks, twice_blocks in task.views:
         for suffix, b in (("", blocks), (".twice", twice_blocks)):
             if b is not None and len(b):
                 tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), K, T, b)
     t1 = time.perf_counter()
     coloured = any(ctx.scratch.has(f"{e[0]}.color") for e in task.views)
-    mesh = tsdf.mesh_arrays(colorize=functools.partial(_tile_colours, ctx, task) if coloured else None)
+    mesh = tsdf.mesh_arrays(colorize=functools.partial(_tile_colours, ctx, task, view_keys, keys) if coloured
+                            else None)
     if not ctx.keep_grid:
         ctx.grid = None
     if task.mode == "mesh":
@@ -1322,10 +1325,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                             blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
                         kept.append(blocks)
                     entries.append((i, views[i].K, views[i].cam_from_world, kept[0], kept[1]))
-                # the tile's blocks are those its views' blocks, cut to the tile, make up
-                n_blocks = len(np.unique(np.concatenate(
-                    [_block_keys(b) for e in entries for b in e[3:] if b is not None] or [np.zeros(0, np.int64)])))
-                yield True, TileTask(tile=tile, tile_blocks=tile_blocks, n_blocks=n_blocks, views=entries, mode=mode,
+                yield True, TileTask(tile=tile, tile_blocks=tile_blocks, views=entries, mode=mode,
                                      grid_blocks=grid_blocks)
 
         # starting a worker costs about 2 s (imports, numba caches): worth it for many tiles only
