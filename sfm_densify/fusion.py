@@ -866,8 +866,9 @@ def confidence_png(confidence: np.ndarray) -> np.ndarray:
 class FusionOutcome:
     """What :func:`fuse_views` produced: legacy Open3D ``mesh`` and ``point_cloud`` (both
     None when the tiles went to a ``tile_sink``), per-view ``view_stats`` (shares of kept,
-    supported and unchecked pixels), ``timings_s``, the number of ``tiles`` and the
-    number of ``fused_points``."""
+    supported and unchecked pixels), ``timings_s``, the number of ``tiles``, the
+    number of ``fused_points``, and the TSDF ``blocks`` integrated and those skipped
+    (``pruned_blocks``, see :func:`prune_blocks`)."""
 
     mesh: object
     point_cloud: object
@@ -875,6 +876,8 @@ class FusionOutcome:
     timings_s: dict
     tiles: int = 1
     fused_points: int = 0
+    blocks: int = 0
+    pruned_blocks: int = 0
 
 
 #: the capacity of a grid, over the blocks it will hold: Open3D's hash map slows down
@@ -899,6 +902,40 @@ def _block_keys(blocks: np.ndarray) -> np.ndarray:
 def _key_blocks(keys: np.ndarray) -> np.ndarray:
     mask = (1 << 21) - 1
     return (np.stack([keys >> 42, (keys >> 21) & mask, keys & mask], 1) - _KEY_BIAS).astype(np.int32)
+
+
+def prune_blocks(view_blocks: list, weight_threshold: float) -> tuple[list, np.ndarray, int]:
+    """Drop the TSDF blocks that no surface can come from.
+
+    An integration adds at most 1 to a voxel's weight, and only in the blocks it is given,
+    so a block that at most ``weight_threshold`` integrations touch holds no voxel of
+    weight above it; marching cubes skips every cube with such a corner (or with a corner
+    in a missing block), so the mesh is the same without the block. In a scene whose
+    views each see much that no other sees (a room seen from its middle) this is a third
+    of the blocks.
+
+    Parameters
+    ----------
+    view_blocks : per integrated view, a tuple of (N, 3) int32 block coordinates (or None),
+        one per integration of the view (depth, and the single-view depth integrated twice).
+    weight_threshold : the extraction's threshold (a surface needs a weight above it).
+
+    Returns
+    -------
+    The per-view blocks without the dropped ones, the sorted (K,) int64 keys of the kept
+    blocks (:func:`_block_keys`), and how many were dropped.
+    """
+    keys = [[None if b is None else _block_keys(b) for b in pair] for pair in view_blocks]
+    flat = [k for pair in keys for k in pair if k is not None]
+    if not flat:
+        return view_blocks, np.zeros(0, np.int64), 0
+    uniq, counts = np.unique(np.concatenate(flat), return_counts=True)
+    kept = uniq[counts > weight_threshold]
+    if len(kept) == len(uniq):
+        return view_blocks, uniq, 0
+    out = [tuple(None if b is None else b[np.isin(k, kept, assume_unique=True)] for b, k in zip(pair, kpair))
+           for pair, kpair in zip(view_blocks, keys)]
+    return out, kept, len(uniq) - len(kept)
 
 
 def tile_block_counts(blocks: np.ndarray, tile_blocks: int,
@@ -1137,6 +1174,31 @@ def _view_block_keys(task: TileTask) -> list[np.ndarray]:
             for e in task.views]
 
 
+def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+    """(V,) index in the sorted block ``keys`` of the block holding each (V, 3) vertex
+    (coordinates in blocks), -1 where none. A vertex on a block face (a voxel of the next
+    block at tsdf 0) is given to the block on either side of the face that is there:
+    the one below it may have been pruned (:func:`_prune_blocks`)."""
+
+    def lookup(blocks: np.ndarray) -> np.ndarray:
+        k = _block_keys(blocks)
+        at = np.clip(np.searchsorted(keys, k), 0, max(len(keys) - 1, 0))
+        at[(keys[at] != k) if len(keys) else slice(None)] = -1
+        return at
+
+    at = lookup(np.floor(scaled).astype(np.int64))
+    miss = np.flatnonzero(at < 0)
+    if len(miss) and len(keys):
+        s = scaled[miss]
+        sides = (np.floor(s - eps).astype(np.int64), np.floor(s + eps).astype(np.int64))
+        for combo in range(8):  # a fixed order: the result does not depend on the tiling
+            b = np.stack([sides[(combo >> a) & 1][:, a] for a in range(3)], 1)
+            found = lookup(b)
+            take = (at[miss] < 0) & (found >= 0)
+            at[miss[take]] = found[take]
+    return at
+
+
 def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray], keys: np.ndarray,
                   vertices: np.ndarray) -> np.ndarray:
     """:func:`vertex_colours` of a tile's vertices from its views, each view colouring only
@@ -1144,13 +1206,7 @@ def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray]
     union): so a vertex gets the same colour in any tiling (its block's views are all
     members of the tile that owns it)."""
     params = ctx.params
-    vb = np.floor(vertices / (params.voxel_size * params.block_resolution)).astype(np.int64)
-    vkeys = _block_keys(vb)
-    at = np.clip(np.searchsorted(keys, vkeys), 0, max(len(keys) - 1, 0))
-    if len(keys):
-        at[keys[at] != vkeys] = -1
-    else:
-        at[:] = -1
+    at = _vertex_blocks(vertices / (params.voxel_size * params.block_resolution), keys)
 
     def views():
         for (i, K, T, _, _), own_keys in zip(task.views, view_keys):
@@ -1208,7 +1264,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
 
     Two passes: the first checks every view against its neighbours and records the TSDF
     blocks its kept depth touches; the second integrates the views into one grid sized
-    to exactly those blocks, or, for a large scene, tile by tile.
+    to exactly those blocks, or, for a large scene, tile by tile, leaving out the blocks
+    that too few views touch for a surface to come from them (:func:`prune_blocks`).
 
     Parameters
     ----------
@@ -1295,8 +1352,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         finally:
             io_threads.shutdown(wait=True, cancel_futures=True)
         t_pass1 = time.perf_counter() - t0
-        all_keys = np.unique(np.concatenate([_block_keys(b) for pair in view_blocks for b in pair
-                                             if b is not None] or [np.zeros(0, np.int64)]))
+        view_blocks, all_keys, n_pruned = prune_blocks(view_blocks, params.weight_threshold)
         res = params.block_resolution
         tiled = tile_voxels > 0 or len(all_keys) > max_blocks
         tile_blocks = max(1, (tile_voxels or AUTO_TILE_VOXELS) // res) if tiled else 0
@@ -1311,7 +1367,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
             tiles = np.zeros((1, 3), np.int64)
             grid_blocks = len(all_keys)
             members[(0, 0, 0)] = list(range(len(views)))
-        logger.info("fusion: %d blocks in %d tile(s)", len(all_keys), len(tiles))
+        logger.info("fusion: %d blocks in %d tile(s); %d blocks touched by at most %g integrations (no surface "
+                    "can come from them) skipped", len(all_keys), len(tiles), n_pruned, params.weight_threshold)
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
         mode = "mesh" if not tiled else "part" if (tile_sink is None or with_faces) else "points"
 
@@ -1366,6 +1423,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     finally:
         scratch.close()
     return FusionOutcome(mesh=mesh, point_cloud=pcd, view_stats=stats, tiles=len(tiles), fused_points=n_points,
+                         blocks=len(all_keys), pruned_blocks=n_pruned,
                          timings_s={"checks": t_check, "blocks": t_pass1 - t_check, "integrate": t_integrate,
                                     "extract": t_extract})
 

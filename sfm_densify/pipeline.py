@@ -954,6 +954,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
             "origin": origin.tolist(),
             "consistency_views": k, "rule": asdict(rule),
             "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
+            "blocks": outcome.blocks, "pruned_blocks": outcome.pruned_blocks,
             "points_streamed": streamed,
             "mesh_vertices": writer.n_vertices if streamed else len(outcome.mesh.vertices),
             "mesh_triangles": writer.n_faces if streamed else len(outcome.mesh.triangles),

@@ -6,10 +6,10 @@ import pytest
 from sfm_densify.fusion import FusionParams, TSDFFusion, fusion_params_from_stats, vertex_colours
 
 
-def _look_at_box_views():
+def _look_at_box_views(angles_deg=(0, 90, 180, 270)):
     """Cameras on a ring around the origin looking at it, radius 3."""
     poses = []
-    for a in np.deg2rad([0, 90, 180, 270]):
+    for a in np.deg2rad(angles_deg):
         c = np.array([3 * np.sin(a), 0.0, -3 * np.cos(a)])
         z = -c / np.linalg.norm(c)
         x = np.cross([0, 1, 0], z)
@@ -174,3 +174,46 @@ def test_canonical_arrays_merge_equal_vertices_whatever_their_order():
     np.testing.assert_array_equal(vo[to[0]], v[[0, 1, 2]])
     assert {tuple(map(tuple, vo[tt])) for tt in to} == {tuple(map(tuple, v[[0, 1, 2]])),
                                                         tuple(map(tuple, v[[2, 3, 4]]))}
+
+
+def test_blocks_too_few_views_touch_are_skipped_and_the_surface_is_the_same():
+    """Eight views of a cube, and a ninth that alone sees a far wall: the wall's blocks
+    (touched once, weight threshold 1) are skipped, and the mesh is exactly the one that
+    integrating every block gives; vertices on the face of a skipped block keep a colour."""
+    from sfm_densify.fusion import FusionView, fuse_views
+
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    params = FusionParams(voxel_size=0.02, depth_max=10, weight_threshold=1.0)
+    poses = _look_at_box_views(range(0, 360, 45))
+    depths = [_box_depth(K, T, 160, 120, 0.5) for T in poses]
+    # the ninth: the first camera's pose, seeing a wall 2 behind the cube where the cube is not
+    wall = np.where(depths[0] > 0, 0, 5.0).astype(np.float32)
+    poses.append(poses[0])
+    depths.append(wall)
+    colour = np.full((120, 160, 3), 180, np.uint8)
+    views = [FusionView(f"v{i}", K, T) for i, T in enumerate(poses)]
+    out = fuse_views(views, params, load_depth=lambda n: depths[int(n[1:])], load_color=lambda n: colour,
+                     neighbours={}, progress=False)
+    assert out.pruned_blocks > 100 and out.blocks > 20
+    plain = TSDFFusion(params, "cpu")
+    for d, T in zip(depths, poses):
+        plain.integrate(d, K, T)
+    a, b = np.asarray(out.mesh.vertices), np.asarray(plain.mesh().vertices)
+    assert len(a) > 5000 and np.array_equal(a, b)
+    # colours as without skipping: the views' grey level, but for the cube's top rim,
+    # which no view's depth reaches within the truncation band (the fallback grey)
+    c = np.asarray(out.mesh.vertex_colors)
+    seen = np.all(np.abs(c - 180 / 255) < 1e-6, 1)
+    assert seen.mean() > 0.99 and np.all(np.abs(c[~seen] - 0.5) < 0.01)
+
+
+def test_a_vertex_on_a_block_face_belongs_to_a_block_that_is_there():
+    from sfm_densify.fusion import _block_keys, _vertex_blocks
+
+    keys = np.sort(_block_keys(np.array([[0, 0, 0], [2, 0, 0]])))
+    # in block 0; on the face between blocks 1 (missing) and 2, just below it; in no block
+    scaled = np.array([[0.5, 0.5, 0.5], [2.0 - 1e-7, 0.5, 0.5], [1.5, 0.5, 0.5]])
+    at = _vertex_blocks(scaled, keys)
+    assert keys[at[0]] == _block_keys(np.array([[0, 0, 0]]))[0]
+    assert keys[at[1]] == _block_keys(np.array([[2, 0, 0]]))[0]
+    assert at[2] == -1
