@@ -78,9 +78,10 @@ class MultiViewParams:
     subsample_steps : relative depth changes whose costs a parabola is fitted through after
         the rounds, for precision below the rounds' steps (empty: off).
     full_steps, full_window : the same at the view's full resolution, with that window
-        (empty: off).
+        (empty: off, the default: on the generated scenes it lowered REL by 1e-4 to 7e-4
+        and cost 0.1 s per 640x480 view, a sixth of the stage).
     full_edge_window : window of the full-resolution choice between the 4 nearest
-        half-resolution estimates.
+        half-resolution estimates (0: off).
     ratio_median : side (3 or 5; 0: off) of a median filter over the ratio of the searched
         to the input depth, at the working resolution: winner-take-all leaves isolated
         wrong choices on grazing, finely textured surfaces (floors), which it removes
@@ -95,11 +96,11 @@ class MultiViewParams:
     min_ncc: float = 0.3
     margin: float = 0.02
     scale: float = 0.5
-    round_scales: tuple = ((0.9, 0.95, 1.05, 1.1), (0.98, 0.99, 1.01, 1.02))
+    round_scales: tuple = ((0.9, 0.95, 1.05, 1.1), (0.985, 1.015))
     round_shifts: tuple = ((1, 3, 8), (1, 2))
     round_windows: tuple = (7, 5)
     subsample_steps: tuple = (-0.01, -0.005, 0.0, 0.005, 0.01)
-    full_steps: tuple = (-0.005, 0.0, 0.005)
+    full_steps: tuple = ()
     full_window: int = 9
     full_edge_window: int = 5
     ratio_median: int = 5
@@ -626,27 +627,29 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     import cv2
 
     timings["upsample"] = time.perf_counter() - t1
-    if params.full_steps:
+    if params.full_edge_window or params.full_steps:
         t1 = time.perf_counter()
-        full = _Level(grey, K, sources, rel, 1.0, params.full_edge_window)
-        # full resolution, first: each pixel may take the ratio of any of its 4 nearest
-        # half-resolution pixels, whichever the images prefer (depth edges to the pixel,
-        # with a small window so that they do not fatten)
+        full = _Level(grey, K, sources, rel, 1.0, params.full_edge_window or params.full_window)
         cost_f = np.empty((H, W), np.float32)
         ncc_f = np.empty((H, W), np.float32)
         tex_f = np.empty((H, W), np.bool_)
-        best_cost = np.full((H, W), np.inf, np.float32)
-        best_depth = out.copy()
-        best_ncc = np.zeros((H, W), np.float32)
-        cand = np.empty((H, W), np.float32)
-        for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
-            _neighbour_ratio(ratio, depth, dy, dx, cand)
-            full.evaluate(cand, params, cost_f, ncc_f, tex_f)
-            _select(cost_f, ncc_f, cand, depth, params.prior_weight, 1.0 - params.min_ncc, 0.0, best_cost,
-                    best_depth, best_ncc)
-        out = best_depth
-        # then the same parabola through small scale changes, for precision
-        out = _parabola_refine(full, out, params.full_steps, params.full_window, params, ncc_f, tex_f)
+        if params.full_edge_window:
+            # full resolution, first: each pixel may take the ratio of any of its 4 nearest
+            # half-resolution pixels, whichever the images prefer (depth edges to the pixel,
+            # with a small window so that they do not fatten)
+            best_cost = np.full((H, W), np.inf, np.float32)
+            best_depth = out.copy()
+            best_ncc = np.zeros((H, W), np.float32)
+            cand = np.empty((H, W), np.float32)
+            for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+                _neighbour_ratio(ratio, depth, dy, dx, cand)
+                full.evaluate(cand, params, cost_f, ncc_f, tex_f)
+                _select(cost_f, ncc_f, cand, depth, params.prior_weight, 1.0 - params.min_ncc, 0.0, best_cost,
+                        best_depth, best_ncc)
+            out = best_depth
+        if params.full_steps:
+            # then the same parabola through small scale changes, for precision
+            out = _parabola_refine(full, out, params.full_steps, params.full_window, params, ncc_f, tex_f)
         timings["full"] = time.perf_counter() - t1
     score = cv2.resize(np.where(textured_h, ncc_h, 0.0).astype(np.float32), (W, H),
                        interpolation=cv2.INTER_NEAREST)
