@@ -340,47 +340,49 @@ def _upsample_ratio(ratio_lo, grey_lo, grey_hi, base_hi, out):
 
 
 @nb.njit(parallel=True, **_JIT)
-def _warp_products(depth, fx, fy, cx, cy, M, e, src, ref, out):
-    """Sample ``src`` at the projection of every pixel of ``depth``; out[0..3] = the sample S,
-    S * S, S * ref and the validity (1 inside the source and in front of it).
+def _warp_products(depth, xv, yv, M, e, src, ref, out):
+    """Sample ``src`` at the projection of every pixel of ``depth``; out[..., 0..3] = the
+    sample S, S * S, S * ref and the validity (1 inside the source and in front of it).
 
-    Pixel (i, j) has its centre at ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy) on the
-    normalised image plane; its 3D point d * ray maps to the source by x = M @ X + e
-    (M = K_s R, e = K_s t); bilinear sampling at x - 0.5 (COLMAP pixel centres).
+    Pixel (i, j) has its centre at (xv[j], yv[i]) = ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy)
+    on the normalised image plane; its 3D point d * (xv, yv, 1) maps to the source by
+    x = M @ X + e (M = K_s R, e = K_s t), which along a row is d * (M[:, 0] xv + a) + e
+    with a per-row ``a``; bilinear sampling at x - 0.5 (COLMAP pixel centres). ``out`` is
+    (h, w, 4): the channels the box filter takes.
     """
     h, w = depth.shape
     hs, ws = src.shape
+    umax = ws - 1.001
+    vmax = hs - 1.001
     for i in nb.prange(h):
-        yv = (i + 0.5 - cy) / fy
+        y = yv[i]
+        au = M[0, 1] * y + M[0, 2]
+        av = M[1, 1] * y + M[1, 2]
+        az = M[2, 1] * y + M[2, 2]
         for j in range(w):
-            out[0, i, j] = 0.0
-            out[1, i, j] = 0.0
-            out[2, i, j] = 0.0
-            out[3, i, j] = 0.0
             d = depth[i, j]
-            if not (d > 0.0):
-                continue
-            xv = (j + 0.5 - cx) / fx
-            X0, X1, X2 = xv * d, yv * d, d
-            u = M[0, 0] * X0 + M[0, 1] * X1 + M[0, 2] * X2 + e[0]
-            v = M[1, 0] * X0 + M[1, 1] * X1 + M[1, 2] * X2 + e[1]
-            z = M[2, 0] * X0 + M[2, 1] * X1 + M[2, 2] * X2 + e[2]
-            if not (z > 1e-9):
-                continue
-            u = u / z - 0.5
-            v = v / z - 0.5
-            if u < 0.0 or v < 0.0 or u > ws - 1.001 or v > hs - 1.001:
-                continue
-            u0 = int(u)
-            v0 = int(v)
-            a = u - u0
-            b = v - v0
-            S = ((1 - a) * (1 - b) * src[v0, u0] + a * (1 - b) * src[v0, u0 + 1]
-                 + (1 - a) * b * src[v0 + 1, u0] + a * b * src[v0 + 1, u0 + 1])
-            out[0, i, j] = S
-            out[1, i, j] = S * S
-            out[2, i, j] = S * ref[i, j]
-            out[3, i, j] = 1.0
+            S = 0.0
+            ok = 0.0
+            if d > 0.0:
+                x = xv[j]
+                z = d * (M[2, 0] * x + az) + e[2]
+                if z > 1e-9:
+                    iz = 1.0 / z
+                    u = (d * (M[0, 0] * x + au) + e[0]) * iz - 0.5
+                    v = (d * (M[1, 0] * x + av) + e[1]) * iz - 0.5
+                    if u >= 0.0 and v >= 0.0 and u <= umax and v <= vmax:
+                        u0 = int(u)
+                        v0 = int(v)
+                        a = u - u0
+                        b = v - v0
+                        top = src[v0, u0] + a * (src[v0, u0 + 1] - src[v0, u0])
+                        bottom = src[v0 + 1, u0] + a * (src[v0 + 1, u0 + 1] - src[v0 + 1, u0])
+                        S = top + b * (bottom - top)
+                        ok = 1.0
+            out[i, j, 0] = S
+            out[i, j, 1] = S * S
+            out[i, j, 2] = S * ref[i, j]
+            out[i, j, 3] = ok
 
 
 @nb.njit(parallel=True, **_JIT)
@@ -463,8 +465,9 @@ class _Level:
             Ks[1] *= hs / Hs
             self.src.append((_resize(s.grey, (hs, ws)), (Ks @ R).astype(np.float64), (Ks @ t).astype(np.float64)))
         n = len(self.src)
-        self.products = np.zeros((4, self.h, self.w), np.float32)
-        self._interleaved = np.zeros((self.h, self.w, 4), np.float32)
+        self.xv = (np.arange(self.w) + 0.5 - self.cx) / self.fx
+        self.yv = (np.arange(self.h) + 0.5 - self.cy) / self.fy
+        self.products = np.zeros((self.h, self.w, 4), np.float32)
         self.sums = np.zeros((n, self.h, self.w, 4), np.float32)
 
     def set_window(self, window: int) -> None:
@@ -485,11 +488,9 @@ class _Level:
         import cv2
 
         for s, (img, M, e) in enumerate(self.src):
-            _warp_products(hyp, self.fx, self.fy, self.cx, self.cy, M, e, img, self.ref, self.products)
-            # window means of the four products in one box-filter call over interleaved
-            # channels (planes are faster to write from numba, channels to filter)
-            cv2.merge(list(self.products), dst=self._interleaved)
-            cv2.boxFilter(self._interleaved, cv2.CV_32F, self.ksize, dst=self.sums[s], normalize=True,
+            _warp_products(hyp, self.xv, self.yv, M, e, img, self.ref, self.products)
+            # window means of the four products in one box-filter call over their channels
+            cv2.boxFilter(self.products, cv2.CV_32F, self.ksize, dst=self.sums[s], normalize=True,
                           borderType=cv2.BORDER_REFLECT)
         _cost(self.mean_r, self.var_r, self.sums, params.best_k, params.min_valid, params.min_texture ** 2,
               self.ksize[0] // 2, cost, ncc, textured)
