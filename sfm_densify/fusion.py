@@ -1256,7 +1256,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                angle_centers: Optional[dict[str, np.ndarray]] = None,
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
-               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 6000,
+               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 15000,
                scratch_dir: Optional[Path] = None,
                tile_sink: Optional[TileAssembler] = None, with_faces: bool = True,
                workers: int = 1, client=None) -> FusionOutcome:
@@ -1285,7 +1285,10 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         :data:`AUTO_TILE_VOXELS`. Each tile integrates only the views that reach it and only its own
         blocks (plus a margin of one block), so memory is bounded by the tile; the tile
         meshes are cut at the tile borders and welded, and equal the one-grid mesh.
-    max_blocks : the block budget of one grid (32 KiB per block of 16^3 voxels: tsdf and weight).
+    max_blocks : the block budget of one grid (32 KiB per block of 16^3 voxels: tsdf and
+        weight; 15,000 blocks and the hash map's slack take about 730 MB). One grid is
+        faster than tiles where it fits: no tile margins and no worker processes to start
+        (the 24-view street: 9.7 s against 11.9 in 12 tiles).
     scratch_dir : folder for the checked depth maps between the passes (None: memory).
     tile_sink : with tiles, a :class:`TileAssembler` that receives each tile's part
         (streamed to files by the caller) instead of building the mesh and cloud in

@@ -984,21 +984,25 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
         if fcfg.preview and summary["fused_points"] > 0:
             from .preview import write_preview
 
+            from .preview import cloud_views, in_view
+
             t0 = time.perf_counter()
+            # only the points the preview's two cameras can see (at most PREVIEW_POINTS,
+            # evenly spaced), read from the file where the cloud is too big to hold
+            cams = [views[n] for n in cloud_views(names)]
+
+            def seen(p: np.ndarray) -> np.ndarray:
+                return np.any([in_view(p, c.K, c.cam_from_world, c.height, c.width, params.depth_max)
+                               for c in cams], axis=0)
+
             if streamed:
-                from .preview import cloud_views, in_view
-
-                # only the points the preview's two cameras can see, of a cloud too big to hold
-                cams = [views[n] for n in cloud_views(names)]
-
-                def seen(p: np.ndarray) -> np.ndarray:
-                    return np.any([in_view(p, c.K, c.cam_from_world, c.height, c.width, params.depth_max)
-                                   for c in cams], axis=0)
-
                 points, colors = export.read_ply_vertices(fused, PREVIEW_POINTS, keep=seen)
             else:
                 pcd = outcome.point_cloud
                 points, colors = np.asarray(pcd.points), (np.asarray(pcd.colors) if pcd.has_colors() else None)
+                keep = np.flatnonzero(seen(points))
+                keep = keep[::max(1, int(np.ceil(len(keep) / PREVIEW_POINTS)))]
+                points, colors = points[keep], (colors[keep] if colors is not None else None)
             try:
                 write_preview(ws.root, image_dir, points=points, colors=colors)
             except (SfmDensifyError, OSError, ValueError) as exc:  # a picture never fails a finished run
