@@ -743,16 +743,16 @@ def _best_angle(depth, K, T, centers, out):
             X2 = R[0, 2] * xc + R[1, 2] * yc + R[2, 2] * zc
             a0, a1, a2 = C[0] - X0, C[1] - X1, C[2] - X2
             na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-            best = 0.0
+            # the largest angle is the arccos of the smallest cosine: one arccos per pixel
+            lowest = 2.0
             for k in range(centers.shape[0]):
                 b0, b1, b2 = centers[k, 0] - X0, centers[k, 1] - X1, centers[k, 2] - X2
                 nb_ = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
                 c = (a0 * b0 + a1 * b1 + a2 * b2) / max(na * nb_, 1e-30)
                 c = min(1.0, max(-1.0, c))
-                ang = np.degrees(np.arccos(c))
-                if ang > best:
-                    best = ang
-            out[i, j] = best
+                if c < lowest:
+                    lowest = c
+            out[i, j] = np.degrees(np.arccos(lowest)) if lowest <= 1.0 else 0.0
 
 
 def triangulation_angle(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
