@@ -208,12 +208,17 @@ class DepthConfig(_Section):
         unit="views", minimum=1, maximum=16)
     mv_window: int = option(
         5, "Side of the NCC window of the multi-view stage's last search round, at its working "
-           "resolution (half the view's); the first round and the refinement use 2 more, the "
-           "full-resolution pass 4 more.", unit="pixels", minimum=3, maximum=15)
+           "resolution (half the view's); the first round and the refinement use 2 more.", unit="pixels",
+        minimum=3, maximum=15)
     mv_prior_weight: float = option(
         0.05, "Pull of the multi-view stage towards the input depth, in cost units (1 - NCC); reached "
               "at 10% depth difference, so texture-less regions keep their input depth.",
         unit="cost units", minimum=0.0)
+    mv_sweep_planes: int = option(
+        24, "Constant-depth planes of the multi-view stage's coarse plane sweep (at a quarter of the "
+            "view's resolution, log-spaced over 0.6 to 1.6 times the range of the view's input depth): "
+            "it finds depths far from the input's where the images prefer them, such as a wall that "
+            "interpolation pulled towards a foreground object. 0: off.", unit="planes", minimum=0, maximum=128)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -15,6 +15,12 @@ Method
   few pixels away, on either side, is a candidate). A window's pixels each take their
   own depth from the hypothesis map, so a window follows the surface's shape (slanted
   floors) instead of being fronto-parallel.
+* **Wide hypotheses.** Where the input is far off (a wall that interpolation between
+  the SfM points of a foreground object pulled forward), no scale or shift reaches the
+  true depth: a coarse fronto-parallel plane sweep at a quarter of the resolution
+  (:func:`plane_sweep`) proposes, per pixel, the best of 24 planes over the view's depth
+  range, refined by a parabola, as one more hypothesis map of the first round; like
+  every depth brought from elsewhere it must beat the kept one by the margin.
 * **Cost.** Each source image is warped into the view through the hypothesis depth;
   the normalised cross-correlation (NCC) over a square window is computed with box
   filters (so a hypothesis map costs one warp per pixel and source, whatever the window
@@ -86,6 +92,12 @@ class MultiViewParams:
         to the input depth, at the working resolution: winner-take-all leaves isolated
         wrong choices on grazing, finely textured surfaces (floors), which it removes
         while depth edges, wider than its half side, stay.
+    sweep_planes, sweep_scale, sweep_window, sweep_range, sweep_min_ncc, sweep_min_change :
+        the coarse plane sweep whose result is one more hypothesis map of the first round
+        (see :func:`plane_sweep`; 0 planes: off), which must beat the kept hypothesis by
+        ``sweep_margin``. On 4 views each of two generated
+        scenes it lowered REL from 0.1023 to 0.0940 (weak_room) and 0.0296 to 0.0242
+        (object) for 0.04 s per 640x480 view.
     """
 
     window: int = 7
@@ -104,6 +116,13 @@ class MultiViewParams:
     full_window: int = 9
     full_edge_window: int = 5
     ratio_median: int = 5
+    sweep_planes: int = 24
+    sweep_scale: float = 0.25
+    sweep_window: int = 7
+    sweep_range: tuple = (0.6, 1.6)
+    sweep_min_ncc: float = 0.5
+    sweep_min_change: float = 0.05
+    sweep_margin: float = 0.05
 
 
 @dataclass
@@ -542,7 +561,8 @@ def _median_ratio(ratio: np.ndarray, ksize: int) -> np.ndarray:
 def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiViewParams,
             extra: tuple = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Winner-take-all over hypothesis maps built from the current estimate, one round per
-    entry of ``params.round_scales``; ``extra`` maps are tested in the first round too."""
+    entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
+    first round too, each to beat the kept hypothesis by its own margin."""
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
@@ -559,7 +579,7 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
         hyps = [(current, 0.0)] + [(current * np.float32(s), 0.0) for s in scales]
         hyps += [(_shifted(current, dy * k, dx * k), params.margin) for k in shifts for dy, dx in _DIRECTIONS]
         if r == 0:
-            hyps += [(e, params.margin) for e in extra]
+            hyps += list(extra)
         for hyp, margin in hyps:
             level.evaluate(hyp, params, cost, ncc, textured)
             _select(cost, ncc, hyp, prior, params.prior_weight, 1.0 - params.min_ncc, margin, best_cost,
@@ -569,6 +589,57 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
+
+
+def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: list[SourceView], rel: list,
+                params: MultiViewParams) -> Optional[np.ndarray]:
+    """Depths far from the current estimate that the images prefer, from a coarse
+    fronto-parallel plane sweep, as a hypothesis map for the search (0 = none).
+
+    At ``params.sweep_scale`` of the view's resolution, ``sweep_planes`` constant-depth
+    maps, log-spaced over ``sweep_range`` times the 1st-99th percentile of the current
+    depth, are scored as every hypothesis is (best-k NCC over a ``sweep_window`` window);
+    per pixel the best plane is refined by a parabola through its neighbours' costs (in
+    log depth). A pixel gets the swept depth where its NCC is at least ``sweep_min_ncc``
+    and it differs from the current depth by more than ``sweep_min_change`` (relative):
+    the search's own scales cover smaller changes. Interpolation across a depth edge
+    (a wall behind a foreground object) is often off by more than any of those scales.
+
+    Returns
+    -------
+    (h, w) float32 depth at the sweep's resolution, or None where no pixel qualifies.
+    """
+    level = _Level(grey, K, sources, rel, params.sweep_scale, params.sweep_window)
+    current = _resize_depth(depth, (level.h, level.w))
+    valid = current > 0
+    if not valid.any():
+        return None
+    lo, hi = np.percentile(current[valid], [1, 99])
+    lo, hi = lo * params.sweep_range[0], hi * params.sweep_range[1]
+    n = params.sweep_planes
+    planes = np.exp(np.linspace(np.log(lo), np.log(hi), n)).astype(np.float32)
+    costs = np.empty((n, level.h, level.w), np.float32)
+    ncc = np.empty((level.h, level.w), np.float32)
+    textured = np.empty((level.h, level.w), np.bool_)
+    for k, z in enumerate(planes):
+        level.evaluate(np.where(valid, z, np.float32(0)).astype(np.float32), params, costs[k], ncc, textured)
+    best = np.argmin(costs, axis=0)
+    c0 = np.take_along_axis(costs, best[None], 0)[0]
+    inner = (best > 0) & (best < n - 1)
+    cm = np.take_along_axis(costs, np.clip(best - 1, 0, n - 1)[None], 0)[0]
+    cp = np.take_along_axis(costs, np.clip(best + 1, 0, n - 1)[None], 0)[0]
+    curv = cm + cp - 2 * c0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(inner & (curv > 0), 0.5 * (cm - cp) / curv, 0.0)
+    offset = np.clip(offset, -0.5, 0.5)
+    step = np.log(planes[1] / planes[0]) if n > 1 else 0.0
+    z = planes[best] * np.exp(offset * step).astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        change = np.abs(np.log(z / current))
+    take = valid & inner & (c0 <= 1.0 - params.sweep_min_ncc) & (change > params.sweep_min_change)
+    if not take.any():
+        return None
+    return np.where(take, z, 0).astype(np.float32)
 
 
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
@@ -615,7 +686,13 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         known = np.isfinite(sparse_depth) & (sparse_depth > 0)
         nearest = _resize_depth(np.where(depth > 0, nearest_fill(sparse_depth, known), 0).astype(np.float32),
                                 (half.h, half.w))
-        extra = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]
+        extra = [(m, params.margin) for m in [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]]
+    if params.sweep_planes:
+        t1 = time.perf_counter()
+        swept = plane_sweep(grey, depth, K, sources, rel, params)
+        if swept is not None:
+            extra.append((_resize_depth(swept, (half.h, half.w)), params.sweep_margin))
+        timings["sweep"] = time.perf_counter() - t1
     d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
     timings["search"] = time.perf_counter() - t0
     t1 = time.perf_counter()

@@ -762,7 +762,8 @@ class _SourceImages:
         d = cfg.depth
         res = refine_depth(image, depth, view.K, view.cam_from_world, sources,
                            MultiViewParams(window=d.mv_window + 2, round_windows=(d.mv_window + 2, d.mv_window),
-                                           full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight),
+                                           full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
+                                           sweep_planes=d.mv_sweep_planes),
                            sparse_depth=sparse_depth)
         info = {"sources": names, "textured": res.info.get("textured_share")}
         if problems:

@@ -69,6 +69,24 @@ def test_a_smeared_depth_edge_between_two_textured_planes_moves_to_the_true_edge
     assert np.median(np.abs(res.depth[:, 20:a - 10] / gt[:, 20:a - 10] - 1)) < 0.002
 
 
+def test_a_wall_that_interpolation_pulled_forward_by_30_percent_is_found_by_the_plane_sweep():
+    """Far beyond the search's scales (at most 10%) and shifts: only the coarse plane
+    sweep proposes the wall's depth; without it the prior stays."""
+    from dataclasses import replace
+
+    from sfm_densify.multiview import MultiViewParams
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 7.0)), CENTERS)
+    ref = views[1]
+    prior = ref.depth * np.float32(0.7)  # the sweep spans 0.6-1.6x the prior's range: 0.42-1.12x the truth
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    err = np.abs(_inner(res.depth) / _inner(ref.depth) - 1)
+    assert np.median(err) < 0.005 and np.mean(err < 0.02) > 0.9
+    off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1),
+                       replace(MultiViewParams(), sweep_planes=0))
+    assert np.median(np.abs(_inner(off.depth) / _inner(ref.depth) - 1)) > 0.25
+
+
 def test_sources_of_other_sizes_and_intrinsics_work():
     mesh = scene(quad(-8, 8, -6, 6, 5.0))
     views = render_views(mesh, CENTERS[:2])
