@@ -92,7 +92,7 @@ class MultiViewParams:
         to the input depth, at the working resolution: winner-take-all leaves isolated
         wrong choices on grazing, finely textured surfaces (floors), which it removes
         while depth edges, wider than its half side, stay.
-    sweep_planes, sweep_scale, sweep_window, sweep_range, sweep_min_ncc, sweep_min_change :
+    sweep_planes, sweep_scale, sweep_window, sweep_range, sweep_min_ncc, sweep_min_change, sweep_unique :
         the coarse plane sweep whose result is one more hypothesis map of the first round
         (see :func:`plane_sweep`; 0 planes: off), which must beat the kept hypothesis by
         ``sweep_margin``. On 4 views each of two generated
@@ -123,6 +123,7 @@ class MultiViewParams:
     sweep_min_ncc: float = 0.5
     sweep_min_change: float = 0.05
     sweep_margin: float = 0.05
+    sweep_unique: float = 0.05
 
 
 @dataclass
@@ -600,7 +601,8 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
     maps, log-spaced over ``sweep_range`` times the 1st-99th percentile of the current
     depth, are scored as every hypothesis is (best-k NCC over a ``sweep_window`` window);
     per pixel the best plane is refined by a parabola through its neighbours' costs (in
-    log depth). A pixel gets the swept depth where its NCC is at least ``sweep_min_ncc``
+    log depth). A pixel gets the swept depth where its NCC is at least ``sweep_min_ncc``,
+    every plane 20% or more away costs ``sweep_unique`` more (a distinct minimum),
     and it differs from the current depth by more than ``sweep_min_change`` (relative):
     the search's own scales cover smaller changes. Interpolation across a depth edge
     (a wall behind a foreground object) is often off by more than any of those scales.
@@ -637,6 +639,15 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
     with np.errstate(divide="ignore", invalid="ignore"):
         change = np.abs(np.log(z / current))
     take = valid & inner & (c0 <= 1.0 - params.sweep_min_ncc) & (change > params.sweep_min_change)
+    if params.sweep_unique > 0:
+        # a distinct minimum: every plane 20% or more from the best in depth (and two
+        # steps) costs more by sweep_unique (repeated texture and sky match several
+        # depths about as well; on the lund photos a sweep without this test raised REL
+        # at a holdout seed by half)
+        k = np.arange(n)[:, None, None]
+        far = (np.abs(k - best[None]) >= 2) & (np.abs(k - best[None]) * step >= np.log(1.2))
+        second = np.where(far, costs, np.inf).min(axis=0)
+        take &= second - c0 >= params.sweep_unique
     if not take.any():
         return None
     return np.where(take, z, 0).astype(np.float32)
