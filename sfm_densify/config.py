@@ -225,6 +225,9 @@ class DepthConfig(_Section):
         _model_spec_ok(self.prior, "prior (--prior)", BUILTIN_PRIORS)
         if self.mv_window % 2 == 0:
             raise ConfigError(f"option mv_window (--mv-window) must be odd, got {self.mv_window}")
+        if 0 < self.mv_sweep_planes < 3:
+            raise ConfigError(f"option mv_sweep_planes (--mv-sweep-planes) must be 0 (off) or at least 3 (a "
+                              f"parabola needs a plane on either side of the best), got {self.mv_sweep_planes}")
         for name in ("prior_sha256", "refiner_sha256"):
             v = getattr(self, name)
             if v is not None and not re.fullmatch(r"[0-9a-fA-F]{64}", str(v).strip()):

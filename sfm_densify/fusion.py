@@ -1178,7 +1178,7 @@ def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4) -> n
     """(V,) index in the sorted block ``keys`` of the block holding each (V, 3) vertex
     (coordinates in blocks), -1 where none. A vertex on a block face (a voxel of the next
     block at tsdf 0) is given to the block on either side of the face that is there:
-    the one below it may have been pruned (:func:`_prune_blocks`)."""
+    the one below it may have been pruned (:func:`prune_blocks`)."""
 
     def lookup(blocks: np.ndarray) -> np.ndarray:
         k = _block_keys(blocks)

@@ -697,7 +697,8 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         known = np.isfinite(sparse_depth) & (sparse_depth > 0)
         nearest = _resize_depth(np.where(depth > 0, nearest_fill(sparse_depth, known), 0).astype(np.float32),
                                 (half.h, half.w))
-        extra = [(m, params.margin) for m in [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]]
+        maps = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]
+        extra = [(m, params.margin) for m in maps]
     if params.sweep_planes:
         t1 = time.perf_counter()
         swept = plane_sweep(grey, depth, K, sources, rel, params)

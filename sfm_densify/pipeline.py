@@ -983,9 +983,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
         ws.commit(files, remove=[] if fcfg.mesh else ["mesh.ply"], staged=staged)
         fused = ws / "fused.ply"
         if fcfg.preview and summary["fused_points"] > 0:
-            from .preview import write_preview
-
-            from .preview import cloud_views, in_view
+            from .preview import cloud_views, in_view, write_preview
 
             t0 = time.perf_counter()
             # only the points the preview's two cameras can see (at most PREVIEW_POINTS,

@@ -69,6 +69,7 @@ def test_presets_and_option_errors_name_the_option():
                        ({"max_image_size": 3}, r"max_image_size .* >= 16.*\(or -1\)"),
                        ({"lam": "x"}, r"lam .* must be a number"),
                        ({"prior_sha256": "abc"}, r"prior_sha256 .* 64 hex digits"),
+                       ({"mv_sweep_planes": 2}, r"mv_sweep_planes \(--mv-sweep-planes\) must be 0 \(off\) or at least 3"),
                        ({"voxelsize": 1}, r"unknown option.*did you mean 'voxel_size'")]:
         with pytest.raises(ConfigError, match=match):
             DensifyConfig.from_preset("default", **bad)
