@@ -16,33 +16,23 @@ machine whose speed drifts during the day affects both sides alike.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE / "bench"))
 
-RUN = """
-import json, sys, time
-import sfm_densify
-t = time.perf_counter()
-r = sfm_densify.densify(sys.argv[1], sys.argv[2], sys.argv[3], preset=sys.argv[4], overwrite=True, progress=False)
-print(json.dumps({"wall": time.perf_counter() - t, "views": r.report["depth"]["done"],
-                  "points": r.report["fusion"]["fused_points"]}))
-"""
-
+from bench_scale import launch  # noqa: E402
 
 def run(checkout: Path, scene, out: Path, preset: str) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(checkout)}
-    p = subprocess.run([sys.executable, "-c", RUN, str(scene.sparse_dir), str(scene.image_dir), str(out), preset],
-                       env=env, capture_output=True, text=True, cwd=str(out.parent))
-    if p.returncode != 0:
-        raise SystemExit(f"run with {checkout} failed:\n{p.stderr[-2000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    """One whole run in a fresh process with ``checkout`` first on the path
+    (:func:`bench_scale.launch`); its wall time leaves out the imports."""
+    r = launch(checkout, scene.root, out, preset, {}, timeout=3600)
+    if "error" in r:
+        raise SystemExit(f"run with {checkout} failed: {r['error']}")
+    return {"wall": r["wall_s"], "views": r["views"], "points": r["fused_points"]}
 
 
 def main() -> int:

@@ -1196,6 +1196,8 @@ def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4) -> n
             found = lookup(b)
             take = (at[miss] < 0) & (found >= 0)
             at[miss[take]] = found[take]
+            if np.all(at[miss] >= 0):
+                break
     return at
 
 

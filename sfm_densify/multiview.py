@@ -644,8 +644,8 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
         # steps) costs more by sweep_unique (repeated texture and sky match several
         # depths about as well; on the lund photos a sweep without this test raised REL
         # at a holdout seed by half)
-        k = np.arange(n)[:, None, None]
-        far = (np.abs(k - best[None]) >= 2) & (np.abs(k - best[None]) * step >= np.log(1.2))
+        apart = np.abs(np.arange(n)[:, None, None] - best[None])  # planes from the best
+        far = (apart >= 2) & (apart * step >= np.log(1.2))
         second = np.where(far, costs, np.inf).min(axis=0)
         take &= second - c0 >= params.sweep_unique
     if not take.any():
