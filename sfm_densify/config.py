@@ -200,6 +200,14 @@ class DepthConfig(_Section):
               "the original image's size; zero pixels are ignored: they get no depth (so they are never "
               "fused) and the SfM points seen there are not used. An image without a mask file is used "
               "whole.", metavar="DIR")
+    sky_mask: bool = option(
+        True, "Give no depth to the sky: texture-less, bright regions without SfM points that touch the "
+              "image border gravity points away from and lie above the horizon (gravity from the cameras' "
+              "mean up axis). Without it the prior spans the sky between the roof edges and fusion keeps "
+              "that ceiling.", flag="--sky-mask/--no-sky-mask")
+    sky_max_texture: float = option(
+        2.5, "Sky mask: grey-level standard deviation of a 9x9-pixel window below which it counts as "
+             "texture-less.", unit="grey levels of 0-255", minimum=0.0, min_exclusive=True)
     multiview: bool = option(
         False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
                "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")

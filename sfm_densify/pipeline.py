@@ -16,6 +16,8 @@ One view's data flow::
     priors.relative_depth_from_prior -> relative depth
     align.poisson_align        -> coarse metric depth
     Refiner.refine             -> refined depth
+    sky.sky_mask               -> no depth where the view sees sky
+    multiview.refine_depth     -> photometrically refined depth (default preset)
     export.write_depth         -> OUT/depth/<name>.npy + .png
 
 A run over a folder that already holds finished views with the same signature reuses
@@ -54,6 +56,7 @@ from .scene import (TrackTable, View, covisibility, find_model_dir, iter_views, 
                     read_reconstruction,
                     scene_depth_statistics, view_from_record)
 from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_from_observations
+from .sky import SkyParams, sky_mask, world_up
 from .workspace import (CAMERAS_FILE, REPORT_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace,
                         check_image_names)
 
@@ -507,6 +510,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         entries = [e for e in all_entries if e[1] in listed]
     entries = entries if dcfg.max_views is None else entries[: dcfg.max_views]
     mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg, tracks) if dcfg.multiview else None
+    # gravity from every registered camera, so that a subset of views gets the same masks
+    up = world_up([v.cam_from_world for v, _, _ in all_entries if v is not None]) if dcfg.sky_mask else None
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
     usable: list[View] = []
@@ -530,6 +535,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
             if mv is not None:
                 fingerprint["sources"] = mv.fingerprint(view)
+            if up is not None:
+                fingerprint["sky_up"] = _digest(np.round(up, 9))
             t_obs = time.perf_counter() - t0
             npy, png = ws.depth_paths(name)
             old = previous.get(name)
@@ -545,7 +552,7 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
                                problem or f"its {', '.join(changed)} changed since the previous run")
             yield True, _ViewJob(view=view, name=name, obs=obs, fingerprint=fingerprint, mask_file=mask_file,
                                  sources=mv.sources.get(view.image_id, []) if mv is not None else [],
-                                 t_obs=t_obs)
+                                 t_obs=t_obs, sky_up=up)
 
     workers, threads = thread_plan(cfg.workers, len(entries))
     # stage objects given through the API cannot travel to other processes
@@ -594,7 +601,7 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
             sparse_points=out.sparse_points, collisions=out.collisions, coverage=float((out.depth > 0).mean()),
             timings_s=timings, heldout=_heldout_score(rec, view, out.depth, held, scale) if held else None,
-            fingerprint=job.fingerprint, multiview=out.mv_info))
+            fingerprint=job.fingerprint, multiview=out.mv_info, sky=out.sky))
         usable.append(view)
     bar.close()
 
@@ -610,6 +617,10 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         "neighbours": {ids[i]: [[ids[j], n] for j, n in nb] for i, nb in neighbours.items()},
     })
     totals = depth_totals(records, resumed, time.perf_counter() - t_start)
+    if dcfg.sky_mask:
+        shares = [r.sky for r in records.values() if r.sky is not None]
+        totals["sky"] = {"up": None if up is None else [float(x) for x in up],
+                         "mean_share": float(np.mean(shares)) if shares else None}
     ws.update_report(units=dcfg.units, scale=scale, scene=stats, settings=_settings(cfg), depth=totals)
     if not usable:
         raise EmptyResultError(f"no usable view in the reconstruction: all {len(records)} skipped (reasons in "
@@ -628,6 +639,7 @@ class _ViewJob:
     mask_file: Optional[Path]
     sources: list
     t_obs: float = 0.0
+    sky_up: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -643,6 +655,7 @@ class _ViewOutcome:
     depth_png: Optional[bytes] = None
     score_png: Optional[bytes] = None
     mv_info: Optional[dict] = None
+    sky: Optional[float] = None
     timings: dict = field(default_factory=dict)
 
 
@@ -680,10 +693,17 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     except StageOutputError as exc:
         return _ViewOutcome(status=SKIPPED, sparse_points=sparse.count, reason=f"{exc} (view {name})")
     timings = {"load": t_load, "sparse": t_sparse, **vd.timings}
-    depth_sfm, mv_info, score_png = vd.depth, None, None
+    depth_sfm, mv_info, score_png, sky_share = vd.depth, None, None, None
+    if dcfg.sky_mask:
+        t0 = time.perf_counter()
+        sky = sky_mask(image, sparse.uv, view.K, view.cam_from_world, job.sky_up,
+                       SkyParams(max_texture=dcfg.sky_max_texture))
+        depth_sfm = np.where(sky, np.float32(0), depth_sfm)  # before the multi-view stage: it skips them
+        sky_share = float(sky.mean())
+        timings["sky"] = time.perf_counter() - t0
     if dcfg.multiview:
         t0 = time.perf_counter()
-        depth_sfm, score, mv_info = ctx.sources.refine(view, image, vd.depth, sparse.depth, ctx.cfg, job.sources)
+        depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources)
         score_png = export.encode_png(np.round(score * 255).astype(np.uint8))
         timings["multiview"] = time.perf_counter() - t0
     if mask is not None:
@@ -693,7 +713,7 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     depth_png = export.encode_depth_png(depth, ctx.depth_unit)
     timings["encode"] = time.perf_counter() - t0
     return _ViewOutcome(status=DONE, sparse_points=sparse.count, collisions=sparse.n_collisions, depth=depth,
-                        depth_png=depth_png, score_png=score_png, mv_info=mv_info, timings=timings)
+                        depth_png=depth_png, score_png=score_png, mv_info=mv_info, sky=sky_share, timings=timings)
 
 
 class _MultiViewSources:

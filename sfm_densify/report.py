@@ -64,6 +64,8 @@ class ViewRecord:
     multiview : the multi-view stage's account: ``sources`` (image names), ``textured``
         (share of the view with enough texture to match), or ``note`` when it kept the
         input depth (e.g. no usable neighbour).
+    sky : share of the view's pixels taken for sky (:mod:`sfm_densify.sky`), which get no
+        depth; absent with ``--no-sky-mask``.
     """
 
     name: str
@@ -79,6 +81,7 @@ class ViewRecord:
     heldout: Optional[HeldoutScore] = None
     fingerprint: Optional[dict] = None
     multiview: Optional[dict] = None
+    sky: Optional[float] = None
 
     @property
     def skipped(self) -> bool:

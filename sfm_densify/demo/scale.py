@@ -50,6 +50,8 @@ class ScaleSpec:
     window : views before and after a view that can observe its points (the overlap).
     supersample : rays per pixel per axis for the colour (1 keeps 5,000 views quick).
     seed : generator seed (scene, sampling, noise, exposure).
+    forward : every view looks down the street (sky above the roofs), one station per view,
+        instead of two views per station at the facades.
     """
 
     n_views: int = 300
@@ -62,14 +64,21 @@ class ScaleSpec:
     window: int = 12
     supersample: int = 1
     seed: int = 0
+    forward: bool = False
 
 
 def scale_poses(spec: ScaleSpec) -> list[np.ndarray]:
     """(3, 4) cam_from_world of every view, world frame: station ``k`` at
     ``x = 4 + k * spacing``, 1.6 m high; view ``2k`` looks at the +y facade and ``2k+1`` at
-    the -y one, each yawed 25 degrees forward and swaying a little."""
+    the -y one, each yawed 25 degrees forward and swaying a little. With ``spec.forward``,
+    view ``k`` stands at station ``k`` and looks down the street, a little upwards."""
     rng = np.random.default_rng(spec.seed + 1000)
     poses = []
+    if spec.forward:
+        for i in range(spec.n_views):
+            c = np.array([4.0 + i * spec.spacing, 0.3 * np.sin(0.7 * i), 1.6 + 0.1 * np.sin(1.9 * i)])
+            poses.append(look_at(c, c + [10.0, rng.uniform(-0.5, 0.5), 1.0 + rng.uniform(-0.3, 0.3)]))
+        return poses
     for i in range(spec.n_views):
         k, side = i // 2, (1.0 if i % 2 == 0 else -1.0)
         c = np.array([4.0 + k * spec.spacing, 0.3 * np.sin(0.7 * k), 1.6 + 0.1 * np.sin(1.9 * k)])
@@ -98,14 +107,16 @@ def build_scale_project(out_dir, spec: ScaleSpec = ScaleSpec(), *, overwrite: bo
     out = Path(out_dir)
     done = out / "scale.json"
     if done.exists() and not overwrite:
-        if json.loads(done.read_text()).get("spec") == asdict(spec):
+        # a project written before a field existed has that field's default
+        if {**asdict(ScaleSpec()), **json.loads(done.read_text()).get("spec", {})} == asdict(spec):
             return out
         raise FileExistsError(f"{out} holds a scale project of other settings (overwrite=True replaces it)")
     image_dir, sparse_dir = out / "images", out / "sparse" / "0"
     image_dir.mkdir(parents=True, exist_ok=True)
     sparse_dir.mkdir(parents=True, exist_ok=True)
 
-    length = 8.0 + (spec.n_views // 2 + 1) * spec.spacing + 12.0
+    stations = spec.n_views if spec.forward else spec.n_views // 2 + 1
+    length = 8.0 + stations * spec.spacing + (30.0 if spec.forward else 12.0)
     mesh = street_scene(spec.seed, length=length)
     renderer = Renderer(mesh)
     rng = np.random.default_rng(spec.seed)

@@ -1,0 +1,179 @@
+"""Sky: image regions with no surface behind them, which get no depth.
+
+The prior fills the convex hull of a view's SfM points, so the sky between two rows of
+houses becomes a ceiling spanned between the roof edges; the views agree on it, and
+fusion keeps it (on the generated street it was 38% of the fused points, all wrong).
+No SfM point and no photometric match can lie in the sky, so the evidence for that
+ceiling is nil. This stage finds the sky from the image, the view's SfM points and the
+direction of gravity, with rules that a surface rarely meets all at once:
+
+* **texture-less**: the grey-level standard deviation of every pixel's
+  (2 cell + 1)-pixel window is below ``max_texture`` (clear sky is smooth; a rendered
+  one is flat), checked on a grid of ``cell``-pixel cells (the maximum over the cell);
+* **no SfM point** of the view within one cell;
+* a connected region of such cells that **touches the image border on the side gravity
+  points away from** (the top border of an upright view), covers at least ``min_area``
+  of the image, and
+* lies **above the horizon**: at most ``max_below_horizon`` of its cells look below it
+  (the sky cannot; a white window frame reaching the floor does);
+* and is **bright**: its mean brightness (the largest of R, G, B) is at least the
+  image's median (sky is lit; a dark wall in shadow is not sky).
+
+Gravity comes from the cameras: the mean of their "up" axes (-y in COLMAP's camera
+frame). When the cameras disagree on it (the mean is shorter than
+``min_up_agreement``), no view gets a sky mask.
+
+Known misses and risks: clouds are textured, so they keep their depth, and so does the
+sky within a cell of a building edge; a plain, bright, featureless ceiling seen from
+below would be taken for sky (no scene here has one: the generated rooms, the Redwood
+frames and kermit lose nothing with a ground truth; ``--no-sky-mask`` turns the stage
+off).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Iterable, Optional
+
+import cv2
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["SkyParams", "world_up", "sky_mask"]
+
+
+@dataclass(frozen=True)
+class SkyParams:
+    """Thresholds of :func:`sky_mask` (see the module docstring).
+
+    Attributes
+    ----------
+    max_texture : grey-level standard deviation (0-255 scale) below which a window is
+        texture-less.
+    cell : cell side in pixels.
+    min_area : smallest sky region, as a share of the image.
+    max_below_horizon : largest share of a region's cells that may look below the horizon.
+    """
+
+    max_texture: float = 2.5
+    cell: int = 4
+    min_area: float = 0.01
+    max_below_horizon: float = 0.15
+
+
+def world_up(cam_from_world: Iterable[np.ndarray], min_up_agreement: float = 0.7) -> Optional[np.ndarray]:
+    """The world's up direction from camera poses, or None where they disagree.
+
+    Parameters
+    ----------
+    cam_from_world : (3, 4) world-to-camera poses (COLMAP convention: camera y points down
+        in the image).
+    min_up_agreement : the mean of the cameras' unit up axes must be at least this long.
+
+    Returns
+    -------
+    (3,) unit vector in the world frame, or None (no pose, or the cameras are not upright
+    in a common sense: e.g. a capture rotated about its optical axes).
+    """
+    ups = [-np.asarray(T, np.float64)[1, :3] for T in cam_from_world]  # R^T (0, -1, 0)
+    if not ups:
+        return None
+    mean = np.mean(ups, axis=0)
+    n = float(np.linalg.norm(mean))
+    if n < min_up_agreement:
+        logger.info("sky mask off: the cameras' up axes disagree (their mean has length %.2f < %.2f)",
+                    n, min_up_agreement)
+        return None
+    return mean / n
+
+
+def _window_std(grey: np.ndarray, side: int) -> np.ndarray:
+    g = grey.astype(np.float32)
+    mean = cv2.boxFilter(g, -1, (side, side), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.boxFilter(g * g, -1, (side, side), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(sq - mean * mean, 0.0))
+
+
+def _cell_reduce(a: np.ndarray, cell: int, op) -> np.ndarray:
+    hc, wc = a.shape[0] // cell, a.shape[1] // cell
+    return op(a[:hc * cell, :wc * cell].reshape(hc, cell, wc, cell), axis=(1, 3))
+
+
+def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+             up: Optional[np.ndarray], params: SkyParams = SkyParams()) -> np.ndarray:
+    """Pixels of a view that look at the sky (see the module docstring for the rules).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 RGB (undistorted).
+    points_uv : (N, 2) pixel coordinates of the view's SfM observations (COLMAP
+        convention: the centre of the top-left pixel is (0.5, 0.5)).
+    K : (3, 3) pinhole intrinsics in pixels.
+    cam_from_world : (3, 4) world-to-camera pose.
+    up : (3,) unit up direction in the world frame (:func:`world_up`); None: no pixel is sky.
+    params : :class:`SkyParams`.
+
+    Returns
+    -------
+    (H, W) bool, True where the view sees sky. The last ``H % cell`` rows and
+    ``W % cell`` columns are never sky.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"sky_mask: image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    H, W = image.shape[:2]
+    out = np.zeros((H, W), bool)
+    cell = int(params.cell)
+    hc, wc = H // cell, W // cell
+    if up is None or hc < 3 or wc < 3:
+        return out
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    smooth = _cell_reduce(_window_std(grey, 2 * cell + 1), cell, np.max) < params.max_texture
+
+    occupied = np.zeros((hc, wc), np.uint8)
+    uv = np.asarray(points_uv, np.float64).reshape(-1, 2)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    if len(uv):
+        cu = np.clip((uv[:, 0] // cell).astype(np.int64), 0, wc - 1)
+        cv_ = np.clip((uv[:, 1] // cell).astype(np.int64), 0, hc - 1)
+        occupied[cv_, cu] = 1
+        occupied = cv2.dilate(occupied, np.ones((3, 3), np.uint8))
+    candidate = (smooth & (occupied == 0)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=4)
+    if n <= 1:
+        return out
+
+    R = np.asarray(cam_from_world, np.float64)[:, :3]
+    up_cam = R @ np.asarray(up, np.float64)
+    # the border(s) that gravity's "up" points to in the image plane
+    ux, uy = up_cam[0], up_cam[1]
+    borders = []
+    if abs(uy) >= 0.5 * abs(ux):
+        borders.append(labels[0] if uy < 0 else labels[-1])
+    if abs(ux) >= 0.5 * abs(uy):
+        borders.append(labels[:, 0] if ux < 0 else labels[:, -1])
+    touching = set(np.unique(np.concatenate(borders)).tolist()) - {0}
+
+    # elevation of each cell centre's ray above the horizon (sign only)
+    xs = (np.arange(wc) + 0.5) * cell
+    ys = (np.arange(hc) + 0.5) * cell
+    Kinv = np.linalg.inv(np.asarray(K, np.float64))
+    up_pix = Kinv.T @ up_cam  # ray(u, v) . up_cam = (u, v, 1) . up_pix
+    above = (xs[None, :] * up_pix[0] + ys[:, None] * up_pix[1] + up_pix[2]) > 0
+
+    value = _cell_reduce(image.max(axis=2).astype(np.float32), cell, np.mean)
+    median_value = float(np.median(value))
+    sky = np.zeros((hc, wc), bool)
+    for k in sorted(touching):
+        if stats[k, cv2.CC_STAT_AREA] < params.min_area * hc * wc:
+            continue
+        region = labels == k
+        if 1.0 - above[region].mean() > params.max_below_horizon:
+            continue
+        if value[region].mean() < median_value:
+            continue
+        sky |= region
+    out[:hc * cell, :wc * cell] = np.repeat(np.repeat(sky, cell, axis=0), cell, axis=1)
+    return out

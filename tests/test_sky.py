@@ -1,0 +1,127 @@
+"""The sky mask: known answers on drawn images and on a rendered street with sky."""
+
+import json
+
+import numpy as np
+import pytest
+
+import sfm_densify
+from sfm_densify.demo.scale import ScaleSpec, build_scale_project, scale_poses
+from sfm_densify.demo.scenes import Renderer, street_scene
+from sfm_densify.sky import SkyParams, sky_mask, world_up
+
+H, W = 120, 160
+K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
+UPRIGHT = np.hstack([np.eye(3), np.zeros((3, 1))])  # camera y (down in the image) = world y
+UP = np.array([0.0, -1.0, 0.0])
+
+
+def drawn(top: str = "sky", seed: int = 0):
+    """A view whose upper half (above the horizon of UPRIGHT) is ``top`` and whose lower half
+    is textured, with SfM points on the lower half only."""
+    rng = np.random.default_rng(seed)
+    img = rng.integers(40, 220, (H, W, 3)).astype(np.uint8)  # texture everywhere first
+    rows = np.linspace(200, 235, H // 2)[:, None]
+    if top == "sky":
+        img[: H // 2] = np.stack([rows * 0.6, rows * 0.8, rows], -1).astype(np.uint8)[:, :1].repeat(W, 1)
+    elif top == "dark":
+        img[: H // 2] = 20
+    uv = np.stack([rng.uniform(0, W, 200), rng.uniform(H / 2 + 4, H, 200)], 1)
+    return img, uv
+
+
+def test_smooth_bright_region_above_the_horizon_is_sky():
+    img, uv = drawn("sky")
+    sky = sky_mask(img, uv, K, UPRIGHT, UP)
+    assert not sky[H // 2:].any()  # the textured lower half keeps its depth
+    # the upper half is sky, but for the band of cells whose window reaches the texture
+    assert sky[: H // 2 - 8].mean() > 0.97
+
+
+def test_rolled_camera_finds_the_sky_at_its_own_up_border():
+    img, uv = drawn("sky")
+    # rotate the drawing a quarter turn: the sky is now on the image's left
+    img_r = np.ascontiguousarray(np.rot90(img, 1))  # (W, H): the top row becomes the left column
+    uv_r = np.stack([uv[:, 1], W - uv[:, 0]], 1)
+    Kr = np.array([[150.0, 0, H / 2], [0, 150.0, W / 2], [0, 0, 1]])
+    # the camera is rolled by 90 degrees about its axis: world up appears towards image -x
+    R = np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]])
+    pose = np.hstack([R, np.zeros((3, 1))])
+    assert np.allclose(R @ UP, [-1, 0, 0])
+    sky = sky_mask(img_r, uv_r, Kr, pose, UP)
+    assert not sky[:, H // 2:].any()
+    assert sky[:, : H // 2 - 8].mean() > 0.97
+
+
+@pytest.mark.parametrize("case", ["dark", "points", "below", "no_up"])
+def test_what_is_not_sky(case):
+    img, uv = drawn("dark" if case == "dark" else "sky")
+    pose, up = UPRIGHT, UP
+    if case == "points":  # SfM points in the smooth region: a real, plain surface
+        rng = np.random.default_rng(1)
+        uv = np.concatenate([uv, np.stack([rng.uniform(0, W, 300), rng.uniform(0, H / 2, 300)], 1)])
+    elif case == "below":  # the camera looks down by 40 degrees: the smooth half lies below the horizon
+        a = np.radians(40)
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        pose = np.hstack([R, np.zeros((3, 1))])
+        assert (R @ UP)[2] < 0  # up points backwards: the view looks down
+    elif case == "no_up":
+        up = None
+    assert not sky_mask(img, uv, K, pose, up).any()
+
+
+def test_world_up_from_cameras():
+    poses = []
+    for yaw in np.radians([0, 60, 150, 240]):
+        R = np.array([[np.cos(yaw), 0, -np.sin(yaw)], [0, 1, 0], [np.sin(yaw), 0, np.cos(yaw)]])
+        poses.append(np.hstack([R, np.zeros((3, 1))]))
+    assert np.allclose(world_up(poses), UP, atol=1e-12)
+    # cameras rolled every which way agree on no up direction
+    rolled = [np.hstack([np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]]),
+                         np.zeros((3, 1))]) for r in np.radians([0, 90, 180, 270])]
+    assert world_up(rolled) is None
+    assert world_up([]) is None
+
+
+def test_sky_mask_checks_its_image():
+    with pytest.raises(ValueError, match="uint8"):
+        sky_mask(np.zeros((H, W, 3), np.float32), np.zeros((0, 2)), K, UPRIGHT, UP)
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    spec = ScaleSpec(n_views=8, width=160, height=120, points_per_view=150, window=8, forward=True)
+    return build_scale_project(tmp_path_factory.mktemp("street"), spec, progress=False), spec
+
+
+def test_pipeline_gives_the_sky_no_depth(street, tmp_path):
+    """Rendered street with sky: the sky (no surface in the ground truth) gets no depth, the
+    surfaces keep theirs."""
+    project, spec = street
+    info = json.loads((project / "scale.json").read_text())
+    renderer = Renderer(street_scene(spec.seed, length=info["street_length_m"]))
+    f = spec.focal_factor * spec.width
+    Kv = np.array([[f, 0, spec.width / 2], [0, f, spec.height / 2], [0, 0, 1]])
+    outs = {}
+    for on in (True, False):
+        outs[on] = tmp_path / f"sky_{on}"
+        res = sfm_densify.densify(project / "sparse" / "0", project / "images", outs[on], preset="fast",
+                                  sky_mask=on, progress=False)
+        assert ("sky" in res.report["depth"]) == on
+    sky_px = surf_px = sky_kept = surf_lost = without = 0
+    for i, T in enumerate(scale_poses(spec)):
+        _, gt = renderer.render(Kv, T, spec.width, spec.height)
+        name = f"view_{i:05d}.jpg"
+        d_on = np.load(outs[True] / "depth" / f"{name}.npy")
+        d_off = np.load(outs[False] / "depth" / f"{name}.npy")
+        sky, surf = gt <= 0, gt > 0
+        sky_px += int((sky & (d_off > 0)).sum())
+        sky_kept += int((sky & (d_on > 0)).sum())
+        without += int((sky & (d_off > 0)).sum())
+        surf_px += int((surf & (d_off > 0)).sum())
+        surf_lost += int((surf & (d_off > 0) & (d_on == 0)).sum())
+    assert without > 0.05 * spec.n_views * spec.width * spec.height  # the prior does span the sky
+    assert sky_kept < 0.45 * sky_px  # most of that sky loses its depth (62% at 160x120: 4-pixel cells)
+    assert surf_lost < 0.005 * surf_px  # the surfaces keep theirs
+    shares = [json.loads(line).get("sky") for line in (outs[True] / "views.jsonl").read_text().splitlines()]
+    assert all(s is not None and s > 0.05 for s in shares)
