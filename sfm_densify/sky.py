@@ -19,15 +19,21 @@ direction of gravity, with rules that a surface rarely meets all at once:
 * and is **bright**: its mean brightness (the largest of R, G, B) is at least the
   image's median (sky is lit; a dark wall in shadow is not sky).
 
+The cells stop a cell or two short of an edge, so the mask then grows pixel by pixel
+(up to two cells) over bright pixels whose 3x3 window is texture-less and that are not
+next to an SfM point: it reaches the roof edges and tree crowns without crossing them.
+Last, what the sky encloses without an SfM point in it is sky too: clouds, which are
+textured; a lamp or sign with points of its own keeps its depth.
+
 Gravity comes from the cameras: the mean of their "up" axes (-y in COLMAP's camera
 frame). When the cameras disagree on it (the mean is shorter than
 ``min_up_agreement``), no view gets a sky mask.
 
-Known misses and risks: clouds are textured, so they keep their depth, and so does the
-sky within a cell of a building edge; a plain, bright, featureless ceiling seen from
-below would be taken for sky (no scene here has one: the generated rooms, the Redwood
-frames and kermit lose nothing with a ground truth; ``--no-sky-mask`` turns the stage
-off).
+Known misses and risks: clouds that touch a roof or the image border keep their depth;
+a plain, bright, featureless ceiling seen from below would be taken for sky. Measured:
+no pixel with a ground truth is taken on the generated scenes or the Redwood frames; on
+kermit (indoors) 0.3% of the pixels are, narrow bright curtain folds at the top.
+``--no-sky-mask`` turns the stage off.
 """
 
 from __future__ import annotations
@@ -96,9 +102,15 @@ def _window_std(grey: np.ndarray, side: int) -> np.ndarray:
     return np.sqrt(np.maximum(sq - mean * mean, 0.0))
 
 
-def _cell_reduce(a: np.ndarray, cell: int, op) -> np.ndarray:
+def _cell_max(a: np.ndarray, cell: int) -> np.ndarray:
+    """(H // cell, W // cell) maximum of each cell of a float32 map."""
     hc, wc = a.shape[0] // cell, a.shape[1] // cell
-    return op(a[:hc * cell, :wc * cell].reshape(hc, cell, wc, cell), axis=(1, 3))
+    return cv2.dilate(a, np.ones((cell, cell), np.uint8), anchor=(0, 0))[:hc * cell:cell, :wc * cell:cell]
+
+
+def _cell_mean(a: np.ndarray, cell: int) -> np.ndarray:
+    hc, wc = a.shape[0] // cell, a.shape[1] // cell
+    return cv2.resize(a[:hc * cell, :wc * cell], (wc, hc), interpolation=cv2.INTER_AREA)
 
 
 def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
@@ -130,7 +142,7 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     if up is None or hc < 3 or wc < 3:
         return out
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    smooth = _cell_reduce(_window_std(grey, 2 * cell + 1), cell, np.max) < params.max_texture
+    smooth = _cell_max(_window_std(grey, 2 * cell + 1), cell) < params.max_texture
 
     occupied = np.zeros((hc, wc), np.uint8)
     uv = np.asarray(points_uv, np.float64).reshape(-1, 2)
@@ -163,7 +175,8 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     up_pix = Kinv.T @ up_cam  # ray(u, v) . up_cam = (u, v, 1) . up_pix
     above = (xs[None, :] * up_pix[0] + ys[:, None] * up_pix[1] + up_pix[2]) > 0
 
-    value = _cell_reduce(image.max(axis=2).astype(np.float32), cell, np.mean)
+    brightness = cv2.max(cv2.max(image[..., 0], image[..., 1]), image[..., 2])  # largest of R, G, B
+    value = _cell_mean(brightness.astype(np.float32), cell)
     median_value = float(np.median(value))
     sky = np.zeros((hc, wc), bool)
     for k in sorted(touching):
@@ -175,5 +188,28 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
         if value[region].mean() < median_value:
             continue
         sky |= region
+    if not sky.any():
+        return out
     out[:hc * cell, :wc * cell] = np.repeat(np.repeat(sky, cell, axis=0), cell, axis=1)
-    return out
+    # the cells stop up to two cells short of an edge (the window, the points' margin):
+    # grow the sky over bright pixels whose 3x3 window is smooth, which stops at the edge
+    smooth_px = (_window_std(grey, 3) < params.max_texture) & (brightness >= median_value)
+    if len(uv):
+        near = np.zeros((H, W), np.uint8)
+        near[np.clip(uv[:, 1].astype(np.int64), 0, H - 1), np.clip(uv[:, 0].astype(np.int64), 0, W - 1)] = 1
+        smooth_px &= cv2.dilate(near, np.ones((3, 3), np.uint8)) == 0
+    grow = smooth_px.astype(np.uint8)
+    mask = out.astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    for _ in range(2 * cell):
+        mask = cv2.dilate(mask, kernel) & grow | mask
+    # what the sky encloses without an SfM point in it is sky too: clouds (textured, so
+    # not found above); a floating object with points of its own keeps its depth
+    n, holes = cv2.connectedComponents(1 - mask, connectivity=8)
+    fill = np.ones(n, bool)
+    fill[0] = False  # label 0 is the sky itself
+    for edge in (holes[0], holes[-1], holes[:, 0], holes[:, -1]):
+        fill[edge] = False
+    if len(uv):
+        fill[holes[np.clip(uv[:, 1].astype(np.int64), 0, H - 1), np.clip(uv[:, 0].astype(np.int64), 0, W - 1)]] = False
+    return mask.astype(bool) | fill[holes]

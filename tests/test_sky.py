@@ -38,6 +38,18 @@ def test_smooth_bright_region_above_the_horizon_is_sky():
     assert sky[: H // 2 - 8].mean() > 0.97
 
 
+def test_what_the_sky_encloses_without_points_is_sky():
+    img, uv = drawn("sky")
+    rng = np.random.default_rng(3)
+    img[15:35, 60:100] = rng.integers(150, 255, (20, 40, 3))  # a textured cloud in the sky
+    assert sky_mask(img, uv, K, UPRIGHT, UP)[15:35, 60:100].all()
+    # with SfM points on it, it is an object in front of the sky: it keeps its depth
+    lamp = np.stack([rng.uniform(62, 98, 10), rng.uniform(17, 33, 10)], 1)
+    sky = sky_mask(img, np.concatenate([uv, lamp]), K, UPRIGHT, UP)
+    assert not sky[18:32, 63:97].any()
+    assert sky[: H // 2 - 8, :50].mean() > 0.97
+
+
 def test_rolled_camera_finds_the_sky_at_its_own_up_border():
     img, uv = drawn("sky")
     # rotate the drawing a quarter turn: the sky is now on the image's left
@@ -68,6 +80,12 @@ def test_what_is_not_sky(case):
     elif case == "no_up":
         up = None
     assert not sky_mask(img, uv, K, pose, up).any()
+
+
+def test_texture_threshold_decides():
+    img, uv = drawn("sky")  # the drawn sky's grey gradient: a 9x9 standard deviation of about 1.1
+    assert sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(max_texture=2.5)).any()
+    assert not sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(max_texture=0.5)).any()
 
 
 def test_world_up_from_cameras():
