@@ -92,7 +92,7 @@ class MultiViewParams:
         to the input depth, at the working resolution: winner-take-all leaves isolated
         wrong choices on grazing, finely textured surfaces (floors), which it removes
         while depth edges, wider than its half side, stay.
-    sweep_planes, sweep_scale, sweep_window, sweep_range, sweep_min_ncc, sweep_min_change, sweep_unique :
+    sweep_planes, sweep_scale, sweep_window, sweep_range, sweep_min_ncc, sweep_min_change, sweep_max_change, sweep_unique :
         the coarse plane sweep whose result is one more hypothesis map of the first round
         (see :func:`plane_sweep`; 0 planes: off), which must beat the kept hypothesis by
         ``sweep_margin``. On 4 views each of two generated
@@ -122,6 +122,7 @@ class MultiViewParams:
     sweep_range: tuple = (0.6, 1.6)
     sweep_min_ncc: float = 0.5
     sweep_min_change: float = 0.05
+    sweep_max_change: float = 1.0
     sweep_margin: float = 0.05
     sweep_unique: float = 0.05
 
@@ -604,7 +605,9 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
     log depth). A pixel gets the swept depth where its NCC is at least ``sweep_min_ncc``,
     every plane 20% or more away costs ``sweep_unique`` more (a distinct minimum),
     and it differs from the current depth by more than ``sweep_min_change`` (relative):
-    the search's own scales cover smaller changes. Interpolation across a depth edge
+    the search's own scales cover smaller changes; but by at most ``sweep_max_change`` in
+    log depth (a factor 2.7): on lund a plane 25 times farther than a near object's depth
+    won one pixel at the image border. Interpolation across a depth edge
     (a wall behind a foreground object) is often off by more than any of those scales.
 
     Returns
@@ -638,7 +641,8 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
     z = planes[best] * np.exp(offset * step).astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
         change = np.abs(np.log(z / current))
-    take = valid & inner & (c0 <= 1.0 - params.sweep_min_ncc) & (change > params.sweep_min_change)
+    take = (valid & inner & (c0 <= 1.0 - params.sweep_min_ncc) & (change > params.sweep_min_change)
+            & (change <= params.sweep_max_change))
     if params.sweep_unique > 0:
         # a distinct minimum: every plane 20% or more from the best in depth (and two
         # steps) costs more by sweep_unique (repeated texture and sky match several
