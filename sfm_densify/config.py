@@ -155,6 +155,10 @@ class DepthConfig(_Section):
         metavar="NAME|PATH", hidden_aliases=("--prior-model",))
     prior_sha256: Optional[str] = option(
         None, "Expected sha256 of the prior model file, checked before it is opened.", metavar="HEX")
+    planar_extrapolation: float = option(
+        0.03, "Planar prior: how far beyond the triangulation of the view's SfM points the nearest "
+              "point's depth is carried; farther pixels get no depth.", unit="fraction of the image diagonal",
+        minimum=0.0)
     refiner: Union[str, Path, Any, None] = option(
         None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), 'ldcm-small' (the "
               "project's own LDCM-small network, shipped in the package, no download), or an LDCM "

@@ -47,7 +47,7 @@ from .fusion import (FilterRule, FusionView, TileAssembler, clean_mesh, confiden
                      fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
-from .priors import Prior, PriorOutput, default_prior, relative_depth_from_prior
+from .priors import PlanarPrior, Prior, PriorOutput, relative_depth_from_prior
 from .formats import FormatWriter, parse_formats
 from .parallel import JobFailed, run_ordered, thread_plan
 from .refine import PassThroughRefiner, Refiner
@@ -249,7 +249,7 @@ def make_prior(config: DensifyConfig) -> Prior:
     """The prior stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
     spec = config.depth.prior
     if spec == "planar":
-        return default_prior()
+        return PlanarPrior(max_extrapolation=config.depth.planar_extrapolation)
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
     from .models import load_prior

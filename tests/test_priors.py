@@ -91,3 +91,25 @@ def test_rasterised_interpolation_equals_point_location(n):
     np.testing.assert_array_equal(np.isnan(out), np.isnan(ref))
     m = ~np.isnan(ref)
     np.testing.assert_allclose(out[m], ref[m], rtol=1e-5)
+
+
+def test_planar_extrapolation_option_sets_the_prior_band():
+    from sfm_densify.config import DensifyConfig
+    from sfm_densify.errors import ConfigError
+    from sfm_densify.pipeline import make_prior
+
+    H, W = 40, 50
+    sparse = np.zeros((H, W))
+    sparse[:21:4, :26:5] = 3.0  # samples in the top-left quarter only
+    image = np.zeros((H, W, 3), np.uint8)
+    diag = np.hypot(H, W)
+    for fraction in (0.0, 0.1):
+        prior = make_prior(DensifyConfig.from_preset("default", planar_extrapolation=fraction).resolved())
+        out = prior.predict(image, sparse)
+        # the hull spans rows 0-20 and columns 0-25; the band reaches fraction * diagonal beyond it
+        assert out.valid[:21, :26].all()
+        assert out.valid[20 + int(fraction * diag) - 1, 10]
+        assert not out.valid[20 + int(np.ceil(fraction * diag)) + 2:, :].any()
+        np.testing.assert_allclose(out.values[out.valid], 3.0)
+    with pytest.raises(ConfigError, match="planar_extrapolation"):
+        DensifyConfig.from_preset("default", planar_extrapolation=-0.5)
