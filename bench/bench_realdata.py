@@ -52,13 +52,57 @@ def photos(name: str, out: Path, presets: list[str], seeds: list[int]) -> dict:
             h = r.report["depth"].get("heldout", {})
             res[(preset, seed)] = dict(rel=h.get("rel"), delta1=h.get("delta1"), n=h.get("predicted"),
                                        s_per_view=wall / max(r.report["depth"]["done"], 1),
-                                       fused_points=r.report["fusion"]["fused_points"])
+                                       fused_points=r.report["fusion"]["fused_points"],
+                                       by_track=heldout_by_track_length(root / "sparse" / "0", r.out_dir, seed,
+                                                                        float(r.report.get("scale", 1.0))))
     print(f"\n== {name}: 10% of tracks withheld")
-    print(f"{'preset':10s} {'seed':>4s} {'REL':>8s} {'delta1':>8s} {'obs':>6s} {'s/view':>7s} {'points':>8s}")
+    print(f"{'preset':10s} {'seed':>4s} {'REL':>8s} {'delta1':>8s} {'obs':>6s} {'s/view':>7s} {'points':>8s}   "
+          + "   ".join(f"REL / obs, tracks {k}" for k in TRACK_BINS))
     for (preset, seed), m in res.items():
         print(f"{preset:10s} {seed:4d} {m['rel']:8.4f} {m['delta1']:8.4f} {m['n']:6d} {m['s_per_view']:7.2f} "
-              f"{m['fused_points']:8d}")
+              f"{m['fused_points']:8d}   " + "   ".join(
+                  f"{m['by_track'][k]['rel']:.4f} / {m['by_track'][k]['n']:4d}" for k in TRACK_BINS))
     return {f"{p}_s{s}": m for (p, s), m in res.items()}
+
+
+#: withheld tracks grouped by their length (images observing the point): a point seen in
+#: 2 images is triangulated from one pair, and its own depth is the least certain
+TRACK_BINS = {"2": (2, 2), "3": (3, 3), ">=4": (4, 10**9)}
+
+
+def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: float) -> dict:
+    """REL and delta1 of an output's depth maps at the withheld observations, per track length.
+
+    The same points as the pipeline's ``heldout`` score (10% of tracks, ``seed``), grouped
+    by :data:`TRACK_BINS`.
+    """
+    from sfm_densify.geometry import sample_at
+    from sfm_densify.metrics import depth_metrics
+    from sfm_densify.scene import iter_views, read_reconstruction
+    from sfm_densify.sparse import heldout_point_ids, observations
+    from sfm_densify.workspace import Workspace
+
+    rec = read_reconstruction(model_dir)
+    held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
+    pred, gt, length = [], [], []
+    ws = Workspace(out_dir)
+    for view, _, _ in iter_views(rec):
+        npy = ws.depth_paths(view.name)[0] if view is not None else None
+        if npy is None or not npy.exists():
+            continue
+        uv, z, _, tl, _ = observations(rec, view, only=held)
+        p, _ = sample_at(np.load(npy), uv)
+        pred.append(p)
+        gt.append(z * scale)
+        length.append(tl)
+    pred, gt, length = (np.concatenate(a) if a else np.zeros(0) for a in (pred, gt, length))
+    out = {}
+    for key, (lo, hi) in TRACK_BINS.items():
+        m = (length >= lo) & (length <= hi)
+        d = depth_metrics(pred[m], gt[m])
+        out[key] = dict(rel=d["rel"] if d["n"] else float("nan"), delta1=d["delta1"] if d["n"] else float("nan"),
+                        n=int(d["n"]))
+    return out
 
 
 def redwood_model(out: Path, max_points: int = 300):
