@@ -13,7 +13,9 @@ Usage::
   poses: up to 300 SIFT keypoints per frame with the sensor depth become 3D points,
   observed in every other frame where they project onto a sensor depth within 2% (a
   SfM-like sparse input). Each frame is scored against its own sensor depth on the
-  pixels more than 3 px from any of its sparse points.
+  pixels more than 3 px from any of its sparse points, and the fused cloud against the
+  frames' sensor depth back-projected into the world (F-scores at 1% and 2% of its
+  diagonal).
 
 All presets run in the same process, one after the other. Sets that are absent print a
 skip line.
@@ -177,14 +179,35 @@ def redwood_model(out: Path, max_points: int = 300):
     return sparse, root / "color", {n: (depths[n], masks[n]) for n in names}
 
 
+def sensor_cloud(sparse: Path, gt: dict, step: int = 7) -> np.ndarray:
+    """(N, 3) world points (m) of the frames' sensor depth, every ``step``-th valid pixel."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sparse))
+    pts = []
+    for im in sorted(rec.images.values(), key=lambda im: im.name):
+        depth = gt[im.name][0]
+        cam = rec.cameras[im.camera_id]
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u]
+        Xc = np.stack([(u + 0.5 - cam.principal_point_x) / cam.focal_length_x * z,
+                       (v + 0.5 - cam.principal_point_y) / cam.focal_length_y * z, z], 1)
+        T = np.asarray(im.cam_from_world().matrix())
+        pts.append(((Xc - T[:, 3]) @ T[:, :3])[::step])
+    return np.concatenate(pts)
+
+
 def redwood(out: Path, presets: list[str]) -> dict:
     import sfm_densify
-    from sfm_densify.metrics import depth_metrics
+    from sfm_densify.demo.evaluate import load_points
+    from sfm_densify.metrics import depth_metrics, fscores
 
     if not (DATA / "rgbd" / "redwood_open3d" / "RGBD" / "trajectory.log").exists():
         print("skip redwood: the data set is absent")
         return {}
     sparse, images, gt = redwood_model(out / "redwood")
+    cloud = sensor_cloud(sparse, gt)
+    diagonal = float(np.linalg.norm(cloud.max(0) - cloud.min(0)))
     res = {}
     for preset in presets:
         t0 = time.perf_counter()
@@ -201,10 +224,16 @@ def redwood(out: Path, presets: list[str]) -> dict:
                            rmse=float(np.mean([m["rmse"] for m in per.values()])),
                            coverage=float(np.mean([m["coverage"] for m in per.values()])),
                            s_per_view=wall / len(gt))
+        f1, f2 = fscores(load_points(r.fused_ply), cloud, [0.01 * diagonal, 0.02 * diagonal])
+        res[preset].update(fused_p2=f2.precision, fused_r2=f2.recall, fused_f2=f2.fscore, fused_f1=f1.fscore)
     print("\n== redwood (5 RGB-D frames, poses given, ~300 keypoint depths per frame; scored away from them)")
-    print(f"{'preset':10s} {'REL':>8s} {'delta1':>8s} {'RMSE m':>8s} {'cover':>7s} {'s/view':>7s}")
+    print(f"fused cloud against the frames' sensor depth back-projected ({len(cloud)} points, diagonal "
+          f"{diagonal:.2f} m)")
+    print(f"{'preset':10s} {'REL':>8s} {'delta1':>8s} {'RMSE m':>8s} {'cover':>7s} {'s/view':>7s} {'F@1%':>7s} "
+          f"{'P@2%':>7s} {'R@2%':>7s} {'F@2%':>7s}")
     for p, m in res.items():
-        print(f"{p:10s} {m['rel']:8.4f} {m['delta1']:8.4f} {m['rmse']:8.4f} {m['coverage']:7.3f} {m['s_per_view']:7.2f}")
+        print(f"{p:10s} {m['rel']:8.4f} {m['delta1']:8.4f} {m['rmse']:8.4f} {m['coverage']:7.3f} {m['s_per_view']:7.2f} "
+              f"{m['fused_f1']:7.4f} {m['fused_p2']:7.4f} {m['fused_r2']:7.4f} {m['fused_f2']:7.4f}")
     return res
 
 

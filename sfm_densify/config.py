@@ -486,6 +486,7 @@ def option_fields() -> list[tuple[str, dataclasses.Field]]:
 PRESETS: dict[str, DensifyConfig] = {
     "fast": DensifyConfig(preset="fast"),
     "default": DensifyConfig(depth=DepthConfig(multiview=True),
-                             fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True),
+                             fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True,
+                                                 visibility_filter=True, free_space_tol=0.02),
                              preset="default"),
 }
