@@ -212,6 +212,10 @@ class DepthConfig(_Section):
     sky_max_texture: float = option(
         2.5, "Sky mask: grey-level standard deviation of a 9x9-pixel window below which it counts as "
              "texture-less.", unit="grey levels of 0-255", minimum=0.0, min_exclusive=True)
+    sky_min_blue: float = option(
+        10.0, "Sky mask: how much bluer than red a region must be on average (a white or warm wall at "
+              "the top of an indoor view is not sky; a grey overcast sky is then not found either).",
+        unit="grey levels of 0-255")
     multiview: bool = option(
         False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
                "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")

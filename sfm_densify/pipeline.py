@@ -697,7 +697,7 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     if dcfg.sky_mask:
         t0 = time.perf_counter()
         sky = sky_mask(image, sparse.uv, view.K, view.cam_from_world, job.sky_up,
-                       SkyParams(max_texture=dcfg.sky_max_texture))
+                       SkyParams(max_texture=dcfg.sky_max_texture, min_blue=dcfg.sky_min_blue))
         depth_sfm = np.where(sky, np.float32(0), depth_sfm)  # before the multi-view stage: it skips them
         sky_share = float(sky.mean())
         timings["sky"] = time.perf_counter() - t0

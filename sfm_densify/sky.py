@@ -17,7 +17,10 @@ direction of gravity, with rules that a surface rarely meets all at once:
 * lies **above the horizon**: at most ``max_below_horizon`` of its cells look below it
   (the sky cannot; a white window frame reaching the floor does);
 * and is **bright**: its mean brightness (the largest of R, G, B) is at least the
-  image's median (sky is lit; a dark wall in shadow is not sky).
+  image's median (sky is lit; a dark wall in shadow is not sky);
+* and is **blue**: its mean blue exceeds its mean red by ``min_blue`` grey levels
+  (measured: clear sky 75-126 on the lund photos and the generated street; a white
+  office wall at the top of a real indoor frame -14, which the other rules took for sky).
 
 The cells stop a cell or two short of an edge, so the mask then grows pixel by pixel
 (up to two cells) over bright pixels whose 3x3 window is texture-less and that are not
@@ -30,9 +33,8 @@ frame). When the cameras disagree on it (the mean is shorter than
 ``min_up_agreement``), no view gets a sky mask.
 
 Known misses and risks: clouds that touch a roof or the image border keep their depth;
-a plain, bright, featureless ceiling seen from below would be taken for sky. Measured:
-no pixel with a ground truth is taken on the generated scenes or the Redwood frames; on
-kermit (indoors) 0.3% of the pixels are, narrow bright curtain folds at the top.
+a grey, overcast sky fails the blue rule and keeps its depth (as without this stage); a
+plain, bright, blue-tinted ceiling or wall at the top of a view would be taken for sky.
 ``--no-sky-mask`` turns the stage off.
 """
 
@@ -61,12 +63,14 @@ class SkyParams:
     cell : cell side in pixels.
     min_area : smallest sky region, as a share of the image.
     max_below_horizon : largest share of a region's cells that may look below the horizon.
+    min_blue : least mean blue minus mean red of a region (grey levels of 0-255).
     """
 
     max_texture: float = 2.5
     cell: int = 4
     min_area: float = 0.01
     max_below_horizon: float = 0.15
+    min_blue: float = 10.0
 
 
 def world_up(cam_from_world: Iterable[np.ndarray], min_up_agreement: float = 0.7) -> Optional[np.ndarray]:
@@ -178,6 +182,7 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     brightness = cv2.max(cv2.max(image[..., 0], image[..., 1]), image[..., 2])  # largest of R, G, B
     value = _cell_mean(brightness.astype(np.float32), cell)
     median_value = float(np.median(value))
+    blue_excess = _cell_mean(image[..., 2].astype(np.float32) - image[..., 0].astype(np.float32), cell)
     sky = np.zeros((hc, wc), bool)
     for k in sorted(touching):
         if stats[k, cv2.CC_STAT_AREA] < params.min_area * hc * wc:
@@ -186,6 +191,8 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
         if 1.0 - above[region].mean() > params.max_below_horizon:
             continue
         if value[region].mean() < median_value:
+            continue
+        if blue_excess[region].mean() < params.min_blue:
             continue
         sky |= region
     if not sky.any():

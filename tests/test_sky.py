@@ -26,6 +26,8 @@ def drawn(top: str = "sky", seed: int = 0):
         img[: H // 2] = np.stack([rows * 0.6, rows * 0.8, rows], -1).astype(np.uint8)[:, :1].repeat(W, 1)
     elif top == "dark":
         img[: H // 2] = 20
+    elif top == "wall":  # a white, slightly warm wall: as bright and smooth as the sky, not blue
+        img[: H // 2] = np.stack([rows, rows * 0.97, rows * 0.93], -1).astype(np.uint8)[:, :1].repeat(W, 1)
     uv = np.stack([rng.uniform(0, W, 200), rng.uniform(H / 2 + 4, H, 200)], 1)
     return img, uv
 
@@ -65,9 +67,9 @@ def test_rolled_camera_finds_the_sky_at_its_own_up_border():
     assert sky[:, : H // 2 - 8].mean() > 0.97
 
 
-@pytest.mark.parametrize("case", ["dark", "points", "below", "no_up"])
+@pytest.mark.parametrize("case", ["dark", "wall", "points", "below", "no_up"])
 def test_what_is_not_sky(case):
-    img, uv = drawn("dark" if case == "dark" else "sky")
+    img, uv = drawn(case if case in ("dark", "wall") else "sky")
     pose, up = UPRIGHT, UP
     if case == "points":  # SfM points in the smooth region: a real, plain surface
         rng = np.random.default_rng(1)
@@ -86,6 +88,12 @@ def test_texture_threshold_decides():
     img, uv = drawn("sky")  # the drawn sky's grey gradient: a 9x9 standard deviation of about 1.1
     assert sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(max_texture=2.5)).any()
     assert not sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(max_texture=0.5)).any()
+    # the drawn sky is 0.4 x its brightness bluer than red (80-94 grey levels)
+    assert sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(min_blue=75)).any()
+    assert not sky_mask(img, uv, K, UPRIGHT, UP, SkyParams(min_blue=100)).any()
+    # the white wall meets every other rule: only the colour keeps it
+    wall, uv = drawn("wall")
+    assert sky_mask(wall, uv, K, UPRIGHT, UP, SkyParams(min_blue=-255)).any()
 
 
 def test_world_up_from_cameras():
