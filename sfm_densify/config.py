@@ -205,7 +205,7 @@ class DepthConfig(_Section):
               "fused) and the SfM points seen there are not used. An image without a mask file is used "
               "whole.", metavar="DIR")
     sky_mask: bool = option(
-        True, "Give no depth to the sky: texture-less, bright regions without SfM points that touch the "
+        True, "Give no depth to the sky: texture-less, bright, blue regions without SfM points that touch the "
               "image border gravity points away from and lie above the horizon (gravity from the cameras' "
               "mean up axis). Without it the prior spans the sky between the roof edges and fusion keeps "
               "that ceiling.", flag="--sky-mask/--no-sky-mask")
@@ -287,10 +287,11 @@ class FusionConfig(_Section):
         unit="fraction", minimum=0.0, maximum=1.0, min_exclusive=True, max_exclusive=True)
     visibility_filter: bool = option(
         False, "Drop pixels that more neighbours see through (the point floats in front of what they "
-               "see, by more than --free-space-tol) than agree with.",
+               "see, by more than --free-space-tol) than agree with. On in the default preset, off in fast.",
         flag="--visibility-filter/--no-visibility-filter")
     free_space_tol: float = option(
-        0.05, "How far in front of a neighbour's surface a point must lie to count as seen through.",
+        0.05, "How far in front of a neighbour's surface a point must lie to count as seen through "
+              "(2% in the default preset, 5% in fast).",
         unit="fraction of depth", minimum=0.0, maximum=1.0, min_exclusive=True, max_exclusive=True)
     min_triangulation_deg: float = option(
         0.0, "Drop pixels whose 3D point none of the checking neighbours (--consistency-views) sees "

@@ -535,8 +535,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
             if mv is not None:
                 fingerprint["sources"] = mv.fingerprint(view)
-            if up is not None:
-                fingerprint["sky_up"] = _digest(np.round(up, 9))
+            if dcfg.sky_mask:  # None too: a view masked under an earlier up is recomputed
+                fingerprint["sky_up"] = None if up is None else _digest(np.round(up, 9))
             t_obs = time.perf_counter() - t0
             npy, png = ws.depth_paths(name)
             old = previous.get(name)

@@ -73,29 +73,45 @@ class SkyParams:
     min_blue: float = 10.0
 
 
-def world_up(cam_from_world: Iterable[np.ndarray], min_up_agreement: float = 0.7) -> Optional[np.ndarray]:
+def world_up(cam_from_world: Iterable[np.ndarray], min_up_agreement: float = 0.7,
+             min_start_agreement: float = 0.3) -> Optional[np.ndarray]:
     """The world's up direction from camera poses, or None where they disagree.
+
+    Each camera's up is its image's "up" axis (-y in COLMAP's camera frame) or, for a
+    view held on its side (portrait photos among landscape ones), its -x or +x axis:
+    whichever of the three is nearest the mean of the cameras' -y axes, refined twice.
+    Views held upside down are not turned (so that a nadir flight whose lines alternate
+    in heading, where -y points north and south by turns, finds no up at all).
 
     Parameters
     ----------
     cam_from_world : (3, 4) world-to-camera poses (COLMAP convention: camera y points down
         in the image).
-    min_up_agreement : the mean of the cameras' unit up axes must be at least this long.
+    min_up_agreement : the mean of the cameras' unit up axes (turned views taken in) must
+        be at least this long.
+    min_start_agreement : the mean of their -y axes, the first estimate, at least this.
 
     Returns
     -------
     (3,) unit vector in the world frame, or None (no pose, or the cameras are not upright
     in a common sense: e.g. a capture rotated about its optical axes).
     """
-    ups = [-np.asarray(T, np.float64)[1, :3] for T in cam_from_world]  # R^T (0, -1, 0)
-    if not ups:
+    R = np.array([np.asarray(T, np.float64)[:3, :3] for T in cam_from_world]).reshape(-1, 3, 3)
+    if not len(R):
         return None
-    mean = np.mean(ups, axis=0)
-    n = float(np.linalg.norm(mean))
-    if n < min_up_agreement:
-        logger.info("sky mask off: the cameras' up axes disagree (their mean has length %.2f < %.2f)",
-                    n, min_up_agreement)
-        return None
+    # rows of R are the camera axes in the world: R^T e_i
+    candidates = np.stack([-R[:, 1], -R[:, 0], R[:, 0]], axis=1)  # (N, 3 candidates, 3)
+    ups = candidates[:, 0]
+    for step in range(3):
+        mean = ups.mean(axis=0)
+        n = float(np.linalg.norm(mean))
+        if n < (min_start_agreement if step == 0 else min_up_agreement) and step != 1:
+            logger.info("sky mask off: the cameras' up axes disagree (their mean has length %.2f < %.2f)",
+                        n, min_up_agreement)
+            return None
+        if step < 2:
+            pick = np.argmax(candidates @ (mean / max(n, 1e-12)), axis=1)
+            ups = candidates[np.arange(len(R)), pick]
     return mean / n
 
 
@@ -133,8 +149,9 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
 
     Returns
     -------
-    (H, W) bool, True where the view sees sky. The last ``H % cell`` rows and
-    ``W % cell`` columns are never sky.
+    (H, W) bool, True where the view sees sky. The cells cover the first ``H // cell``
+    rows and ``W // cell`` columns of cells; the pixel growth and the enclosed-hole fill
+    may reach the remaining border pixels.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

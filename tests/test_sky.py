@@ -106,6 +106,27 @@ def test_world_up_from_cameras():
     rolled = [np.hstack([np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]]),
                          np.zeros((3, 1))]) for r in np.radians([0, 90, 180, 270])]
     assert world_up(rolled) is None
+
+
+def test_world_up_takes_in_portrait_views():
+    """A photo set of landscape and portrait views (held on either side) facing every way:
+    the portrait views' -y axes are horizontal, yet up is found."""
+    rng = np.random.default_rng(0)
+    poses = []
+    for k in range(20):
+        yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.2, 0.2)
+        roll = 0.0 if k < 8 else (np.pi / 2 if k % 2 else -np.pi / 2)
+        Ry = np.array([[np.cos(yaw), 0, -np.sin(yaw)], [0, 1, 0], [np.sin(yaw), 0, np.cos(yaw)]])
+        Rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+        Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+        poses.append(np.hstack([Rz @ Rx @ Ry, np.zeros((3, 1))]))
+    plain = np.mean([-T[1, :3] for T in poses], axis=0)
+    assert np.linalg.norm(plain) < 0.7  # averaging the -y axes alone would give up
+    up = world_up(poses)
+    assert up is not None and np.degrees(np.arccos(np.clip(up @ UP, -1, 1))) < 8
+    # a nadir flight whose lines alternate in heading has no up
+    nadir = [np.hstack([np.diag([s, s, 1.0]) @ np.diag([1, -1.0, -1]), np.zeros((3, 1))]) for s in [1, -1] * 5]
+    assert world_up(nadir) is None
     assert world_up([]) is None
 
 
