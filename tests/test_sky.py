@@ -155,19 +155,23 @@ def test_pipeline_gives_the_sky_no_depth(street, tmp_path):
         res = sfm_densify.densify(project / "sparse" / "0", project / "images", outs[on], preset="fast",
                                   sky_mask=on, progress=False)
         assert ("sky" in res.report["depth"]) == on
-    sky_px = surf_px = sky_kept = surf_lost = without = 0
+    # the default preset masks before its multi-view stage, which never gives a masked pixel depth
+    default = tmp_path / "sky_default"
+    sfm_densify.densify(project / "sparse" / "0", project / "images", default, preset="default", progress=False)
+    sky_px = surf_px = sky_kept = surf_lost = 0
     for i, T in enumerate(scale_poses(spec)):
         _, gt = renderer.render(Kv, T, spec.width, spec.height)
         name = f"view_{i:05d}.jpg"
         d_on = np.load(outs[True] / "depth" / f"{name}.npy")
         d_off = np.load(outs[False] / "depth" / f"{name}.npy")
         sky, surf = gt <= 0, gt > 0
+        d_default = np.load(default / "depth" / f"{name}.npy")
+        assert not np.any((d_default > 0) & (d_on == 0))
         sky_px += int((sky & (d_off > 0)).sum())
         sky_kept += int((sky & (d_on > 0)).sum())
-        without += int((sky & (d_off > 0)).sum())
         surf_px += int((surf & (d_off > 0)).sum())
         surf_lost += int((surf & (d_off > 0) & (d_on == 0)).sum())
-    assert without > 0.05 * spec.n_views * spec.width * spec.height  # the prior does span the sky
+    assert sky_px > 0.05 * spec.n_views * spec.width * spec.height  # the prior does span the sky
     assert sky_kept < 0.45 * sky_px  # most of that sky loses its depth (62% at 160x120: 4-pixel cells)
     assert surf_lost < 0.005 * surf_px  # the surfaces keep theirs
     shares = [json.loads(line).get("sky") for line in (outs[True] / "views.jsonl").read_text().splitlines()]
