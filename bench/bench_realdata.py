@@ -75,35 +75,35 @@ TRACK_BINS = {"2": (2, 2), "3": (3, 3), ">=4": (4, 10**9)}
 def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: float) -> dict:
     """REL and delta1 of an output's depth maps at the withheld observations, per track length.
 
-    The same points as the pipeline's ``heldout`` score (10% of tracks, ``seed``), grouped
-    by :data:`TRACK_BINS`.
+    The pipeline's own ``heldout`` score (10% of tracks, ``seed``; one observation
+    weighted as another), over the withheld tracks of each :data:`TRACK_BINS` length.
     """
-    from sfm_densify.geometry import sample_at
-    from sfm_densify.metrics import depth_metrics
+    from sfm_densify.pipeline import _heldout_score
+    from sfm_densify.report import DONE, ViewRecord, heldout_totals
     from sfm_densify.scene import iter_views, read_reconstruction
-    from sfm_densify.sparse import heldout_point_ids, observations
+    from sfm_densify.sparse import heldout_point_ids
     from sfm_densify.workspace import Workspace
 
     rec = read_reconstruction(model_dir)
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
-    pred, gt, length = [], [], []
+    bins = {key: {p for p in held if lo <= rec.points3D[p].track.length() <= hi}
+            for key, (lo, hi) in TRACK_BINS.items()}
+    records = {key: [] for key in bins}
     ws = Workspace(out_dir)
     for view, _, _ in iter_views(rec):
         npy = ws.depth_paths(view.name)[0] if view is not None else None
         if npy is None or not npy.exists():
             continue
-        uv, z, _, tl, _ = observations(rec, view, only=held)
-        p, _ = sample_at(np.load(npy), uv)
-        pred.append(p)
-        gt.append(z * scale)
-        length.append(tl)
-    pred, gt, length = (np.concatenate(a) if a else np.zeros(0) for a in (pred, gt, length))
+        depth = np.load(npy)
+        for key, ids in bins.items():
+            records[key].append(ViewRecord(name=view.name, status=DONE,
+                                           heldout=_heldout_score(rec, view, depth, ids, scale)))
     out = {}
-    for key, (lo, hi) in TRACK_BINS.items():
-        m = (length >= lo) & (length <= hi)
-        d = depth_metrics(pred[m], gt[m])
-        out[key] = dict(rel=d["rel"] if d["n"] else float("nan"), delta1=d["delta1"] if d["n"] else float("nan"),
-                        n=int(d["n"]))
+    for key, recs in records.items():
+        t = heldout_totals(recs) or {}
+        out[key] = dict(rel=t.get("rel") if t.get("rel") is not None else float("nan"),
+                        delta1=t.get("delta1") if t.get("delta1") is not None else float("nan"),
+                        n=int(t.get("predicted", 0)))
     return out
 
 

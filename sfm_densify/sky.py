@@ -29,8 +29,8 @@ Last, what the sky encloses without an SfM point in it is sky too: clouds, which
 textured; a lamp or sign with points of its own keeps its depth.
 
 Gravity comes from the cameras: the mean of their "up" axes (-y in COLMAP's camera
-frame). When the cameras disagree on it (the mean is shorter than
-``min_up_agreement``), no view gets a sky mask.
+frame, or a portrait view's side axis; see :func:`world_up`). When the cameras disagree
+on it (the mean is shorter than ``min_up_agreement``), no view gets a sky mask.
 
 Known misses and risks: clouds that touch a roof or the image border keep their depth;
 a grey, overcast sky fails the blue rule and keeps its depth (as without this stage); a
@@ -101,18 +101,17 @@ def world_up(cam_from_world: Iterable[np.ndarray], min_up_agreement: float = 0.7
         return None
     # rows of R are the camera axes in the world: R^T e_i
     candidates = np.stack([-R[:, 1], -R[:, 0], R[:, 0]], axis=1)  # (N, 3 candidates, 3)
-    ups = candidates[:, 0]
-    for step in range(3):
-        mean = ups.mean(axis=0)
-        n = float(np.linalg.norm(mean))
-        if n < (min_start_agreement if step == 0 else min_up_agreement) and step != 1:
-            logger.info("sky mask off: the cameras' up axes disagree (their mean has length %.2f < %.2f)",
-                        n, min_up_agreement)
-            return None
-        if step < 2:
-            pick = np.argmax(candidates @ (mean / max(n, 1e-12)), axis=1)
-            ups = candidates[np.arange(len(R)), pick]
-    return mean / n
+    mean = candidates[:, 0].mean(axis=0)
+    n = float(np.linalg.norm(mean))
+    if n >= min_start_agreement:
+        for _ in range(2):
+            pick = np.argmax(candidates @ (mean / n), axis=1)
+            mean = candidates[np.arange(len(R)), pick].mean(axis=0)
+            n = float(np.linalg.norm(mean))
+        if n >= min_up_agreement:
+            return mean / n
+    logger.info("sky mask off: the cameras' up axes disagree (their mean has length %.2f)", n)
+    return None
 
 
 def _window_std(grey: np.ndarray, side: int) -> np.ndarray:
@@ -165,13 +164,14 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     smooth = _cell_max(_window_std(grey, 2 * cell + 1), cell) < params.max_texture
 
-    occupied = np.zeros((hc, wc), np.uint8)
     uv = np.asarray(points_uv, np.float64).reshape(-1, 2)
     uv = uv[np.all(np.isfinite(uv), axis=1)]
+    # the pixel each SfM point falls in (row, column)
+    pr = np.clip(uv[:, 1].astype(np.int64), 0, H - 1)
+    pc = np.clip(uv[:, 0].astype(np.int64), 0, W - 1)
+    occupied = np.zeros((hc, wc), np.uint8)
     if len(uv):
-        cu = np.clip((uv[:, 0] // cell).astype(np.int64), 0, wc - 1)
-        cv_ = np.clip((uv[:, 1] // cell).astype(np.int64), 0, hc - 1)
-        occupied[cv_, cu] = 1
+        occupied[np.minimum(pr // cell, hc - 1), np.minimum(pc // cell, wc - 1)] = 1
         occupied = cv2.dilate(occupied, np.ones((3, 3), np.uint8))
     candidate = (smooth & (occupied == 0)).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=4)
@@ -220,7 +220,7 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     smooth_px = (_window_std(grey, 3) < params.max_texture) & (brightness >= median_value)
     if len(uv):
         near = np.zeros((H, W), np.uint8)
-        near[np.clip(uv[:, 1].astype(np.int64), 0, H - 1), np.clip(uv[:, 0].astype(np.int64), 0, W - 1)] = 1
+        near[pr, pc] = 1
         smooth_px &= cv2.dilate(near, np.ones((3, 3), np.uint8)) == 0
     grow = smooth_px.astype(np.uint8)
     mask = out.astype(np.uint8)
@@ -235,5 +235,5 @@ def sky_mask(image: np.ndarray, points_uv: np.ndarray, K: np.ndarray, cam_from_w
     for edge in (holes[0], holes[-1], holes[:, 0], holes[:, -1]):
         fill[edge] = False
     if len(uv):
-        fill[holes[np.clip(uv[:, 1].astype(np.int64), 0, H - 1), np.clip(uv[:, 0].astype(np.int64), 0, W - 1)]] = False
+        fill[holes[pr, pc]] = False
     return mask.astype(bool) | fill[holes]
