@@ -127,24 +127,59 @@ def fusion_params_from_depths(
 
 
 def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """The order of ``np.lexsort`` by (x, y, z, then the colour channels): positions
-    first, the colours only among the few vertices that share a position."""
+    """(V,) a fixed order of the vertices that depends only on their values: by one int64
+    key per vertex (the position quantised to 2^-21 of the bounding box's longest side,
+    x then y then z), and, among the few that share a key, by exact position, then
+    colour. Equal vertices end up next to each other. One argsort of the key instead of
+    a lexsort of three float columns (2.8 M vertices: 1.1 s instead of 11 s)."""
     if not len(v):
         return np.zeros(0, np.int64)
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
-    if not c.shape[1]:
-        return order
-    vs = v[order]
-    tie = np.all(vs[1:] == vs[:-1], axis=1)
+    lo = v.min(axis=0)
+    extent = float((v.max(axis=0) - lo).max())
+    scale = (1 << 21) / extent if extent > 0 else 0.0
+    q = np.minimum(((v - lo) * scale).astype(np.int64), (1 << 21) - 1)
+    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    order = np.argsort(key)
+    ks = key[order]
+    tie = ks[1:] == ks[:-1]
     if not tie.any():
         return order
-    # runs of equal positions: re-sort each run by colour
     starts = np.flatnonzero(np.r_[True, ~tie])
     ends = np.r_[starts[1:], len(order)]
-    for a, b in zip(starts[ends - starts > 1], ends[ends - starts > 1]):
+    long = ends - starts > 1
+    for a, b in zip(starts[long], ends[long]):
         run = order[a:b]
-        order[a:b] = run[np.lexsort(c[run].T[::-1])]
+        order[a:b] = run[np.lexsort(np.concatenate([v[run], c[run]], axis=1).T[::-1])]
     return order
+
+
+@nb.njit(cache=True, nogil=True)
+def _sort_triangles(t, n_vertices):
+    """(F, 3) rows of ``t`` in lexicographic order (as ``t[np.lexsort(t.T[::-1])]``):
+    a counting sort by the first corner, then an insertion sort of each bucket (a few
+    triangles start at each vertex) by the other two. 4.3 M triangles: 1 s instead of
+    4 s for the lexsort."""
+    start = np.zeros(n_vertices + 1, np.int64)
+    for f in range(t.shape[0]):
+        start[t[f, 0] + 1] += 1
+    for k in range(n_vertices):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    out = np.empty_like(t)
+    for f in range(t.shape[0]):
+        p = fill[t[f, 0]]
+        fill[t[f, 0]] += 1
+        out[p, 0], out[p, 1], out[p, 2] = t[f, 0], t[f, 1], t[f, 2]
+    for k in range(n_vertices):
+        a, b = start[k], start[k + 1]
+        for i in range(a + 1, b):
+            x1, x2 = out[i, 1], out[i, 2]
+            j = i - 1
+            while j >= a and (out[j, 1] > x1 or (out[j, 1] == x1 and out[j, 2] > x2)):
+                out[j + 1, 1], out[j + 1, 2] = out[j, 1], out[j, 2]
+                j -= 1
+            out[j + 1, 1], out[j + 1, 2] = x1, x2
+    return out
 
 
 @nb.njit(cache=True, nogil=True)
@@ -241,7 +276,8 @@ def _renumber_triangles(rank, t):
 
 
 def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
-    """``(v, c, t)`` with the vertices sorted by position, then colour, vertices of equal
+    """``(v, c, t)`` with the vertices in a fixed order of position and colour
+    (:func:`_position_colour_order`), vertices of equal
     position and colour merged into one, and the triangles rotated to start at their
     smallest index (orientation kept), sorted, those that merging made degenerate
     dropped.
@@ -263,12 +299,7 @@ def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
     if not len(t):
         return v_out, c_out, np.zeros((0, 3), np.int64)
     t = _renumber_triangles(rank, np.ascontiguousarray(t, dtype=np.int64))
-    if len(v_out) < 1 << 21:  # one int64 key per triangle sorts faster than a lexsort
-        key = np.sort((t[:, 0] << 42) | (t[:, 1] << 21) | t[:, 2])
-        t = np.stack([key >> 42, (key >> 21) & ((1 << 21) - 1), key & ((1 << 21) - 1)], axis=1)
-    else:
-        t = t[np.lexsort(t.T[::-1])]
-    return v_out, c_out, t
+    return v_out, c_out, _sort_triangles(t, len(v_out))
 
 
 def canonical_mesh(mesh):
@@ -514,16 +545,18 @@ class TSDFFusion:
         return point_cloud_of(self.mesh(weight_threshold) if mesh is None else mesh)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def _accumulate_colours(V, sel, member, depth, color, K, R, t, trunc, sums, counts, best_err, best_col):
     """Adds one view's colour to the vertices it may colour (``member[sel[n]]``, ``sel[n]``
     >= 0) and sees: a vertex (fusion frame) is seen when
     it projects into the image in front of the camera and the depth at its pixel is
     within ``trunc`` of its own z; the colour is sampled bilinearly (pixel centres at
     +0.5, COLMAP's convention). Vertices outside that band keep the sample of the view
-    whose depth came closest (``best_*``), the fallback of a vertex no view sees."""
+    whose depth came closest (``best_*``), the fallback of a vertex no view sees. Each
+    vertex is its own (the views are added in order): the result does not depend on the
+    thread count."""
     H, W = depth.shape
-    for n in range(V.shape[0]):
+    for n in nb.prange(V.shape[0]):
         if sel[n] < 0 or not member[sel[n]]:
             continue
         x = R[0, 0] * V[n, 0] + R[0, 1] * V[n, 1] + R[0, 2] * V[n, 2] + t[0]

@@ -176,6 +176,36 @@ def test_canonical_arrays_merge_equal_vertices_whatever_their_order():
                                                         tuple(map(tuple, v[[2, 3, 4]]))}
 
 
+def test_canonical_order_is_lexicographic_for_triangles_and_groups_equal_vertices():
+    from sfm_densify.fusion import _position_colour_order, _sort_triangles
+
+    rng = np.random.default_rng(3)
+    t = rng.integers(0, 50, (4000, 3))
+    t[::7] = t[1::7][: len(t[::7])]  # repeated triangles
+    np.testing.assert_array_equal(_sort_triangles(t, 50), t[np.lexsort(t.T[::-1])])
+    # vertices on a coarse lattice (many equal coordinates), some repeated, some closer
+    # together than the key's quantum: equal ones are adjacent, the order is the same for
+    # every input order, and it sorts by exact position where keys tie
+    v = rng.integers(0, 20, (3000, 3)).astype(float) * 0.1
+    v[1::9] = v[::9][: len(v[1::9])]
+    v[2::11, 0] += 1e-9
+    c = rng.random((3000, 3))
+    c[1::9] = c[::9][: len(c[1::9])]
+    orders = []
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(len(v))
+        o = _position_colour_order(v[perm], c[perm])
+        assert np.array_equal(np.sort(o), np.arange(len(v)))
+        orders.append(np.c_[v[perm][o], c[perm][o]])
+    assert all(np.array_equal(orders[0], x) for x in orders[1:])
+    rows = [tuple(r) for r in orders[0]]
+    seen, last = set(), None
+    for r in rows:  # equal rows form one run
+        assert r == last or r not in seen
+        seen.add(r)
+        last = r
+
+
 def test_blocks_too_few_views_touch_are_skipped_and_the_surface_is_the_same():
     """Eight views of a cube, and a ninth that alone sees a far wall: the wall's blocks
     (touched once, weight threshold 1) are skipped, and the mesh is exactly the one that
