@@ -235,6 +235,12 @@ class DepthConfig(_Section):
             "view's resolution, log-spaced over 0.6 to 1.6 times the range of the view's input depth): "
             "it finds depths far from the input's where the images prefer them, such as a wall that "
             "interpolation pulled towards a foreground object. 0: off.", unit="planes", minimum=0, maximum=128)
+    mv_scene_planes: int = option(
+        8, "Dominant planes fitted to the SfM points (floors, walls, facades; sequential RANSAC, inliers "
+           "within 1% of the median SfM depth) whose depth the multi-view stage tests as a hypothesis in "
+           "every view: a floor seen between objects, which interpolation bridges with the objects' "
+           "depths, gets the floor's own depth where the images agree. 0: off.", unit="planes",
+        minimum=0, maximum=32)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -21,6 +21,9 @@ Method
   (:func:`plane_sweep`) proposes, per pixel, the best of 24 planes over the view's depth
   range, refined by a parabola, as one more hypothesis map of the first round; like
   every depth brought from elsewhere it must beat the kept one by the margin.
+* **Scene planes.** Dominant planes of the SfM points (:func:`scene_planes`: floors,
+  walls, facades) give one more first-round hypothesis map each: the depth at which
+  the pixel's ray meets the plane, where that lies within the SfM points' height range.
 * **Cost.** Each source image is warped into the view through the hypothesis depth;
   the normalised cross-correlation (NCC) over a square window is computed with box
   filters (so a hypothesis map costs one warp per pixel and source, whatever the window
@@ -98,6 +101,10 @@ class MultiViewParams:
         ``sweep_margin``. On 4 views each of two generated
         scenes it lowered REL from 0.1023 to 0.0940 (weak_room) and 0.0296 to 0.0242
         (object) for 0.04 s per 640x480 view.
+    plane_margin, plane_min_change : the scene planes (:func:`scene_planes`, given to
+        :func:`refine_depth`) are hypotheses of the first round where they differ from the
+        current depth by more than ``plane_min_change`` (relative) and at most
+        ``sweep_max_change`` (log depth); each must beat the kept hypothesis by ``plane_margin``.
     """
 
     window: int = 7
@@ -125,6 +132,8 @@ class MultiViewParams:
     sweep_max_change: float = 1.0
     sweep_margin: float = 0.05
     sweep_unique: float = 0.05
+    plane_margin: float = 0.02
+    plane_min_change: float = 0.05
 
 
 @dataclass
@@ -657,9 +666,128 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
     return np.where(take, z, 0).astype(np.float32)
 
 
+# ---------------------------------------------------------------------------- scene planes
+
+
+@dataclass
+class ScenePlanes:
+    """Dominant planes of a scene (:func:`scene_planes`).
+
+    Attributes
+    ----------
+    planes : (P, 4) float64 rows ``(n, c)`` with unit normal n: ``n . X + c = 0`` (world
+        frame, SfM units).
+    up : (3,) unit up vector of the world (from the cameras), or None.
+    heights : (2,) lowest and highest height (along ``up``) a plane's point may have: the
+        SfM points' range, widened by 2% of the scene's extent; a plane is a hypothesis
+        only where a ray meets it within that range, not wherever its infinite extension
+        does (a facade continued under the road). None: no bound.
+    """
+
+    planes: np.ndarray
+    up: Optional[np.ndarray] = None
+    heights: Optional[np.ndarray] = None
+
+    def __len__(self) -> int:
+        return len(self.planes)
+
+
+def scene_planes(points: np.ndarray, tol: float, *, max_planes: int = 8, min_inliers: int = 50,
+                 min_share: float = 0.03, iterations: int = 400, seed: int = 0,
+                 up: Optional[np.ndarray] = None) -> ScenePlanes:
+    """Dominant planes of a scene's SfM points (floors, walls, facades), by sequential RANSAC.
+
+    Interpolating the SfM depth bridges a floor seen between objects with the objects'
+    depths; a plane fitted to the floor's own points carries its depth there, and the
+    photometric search (:func:`refine_depth`) tests it as a hypothesis.
+
+    Parameters
+    ----------
+    points : (N, 3) world coordinates (SfM units), in a fixed order.
+    tol : inlier distance to a plane (SfM units).
+    max_planes : at most this many planes.
+    min_inliers, min_share : a plane needs at least ``max(min_inliers, min_share * N)`` inliers.
+    iterations : random triples tried per plane (seeded: the same points give the same planes).
+    up : (3,) the world's up vector (e.g. :func:`sfm_densify.sky.world_up`), or None: the
+        points' height range bounds where a plane is a hypothesis.
+
+    Returns
+    -------
+    :class:`ScenePlanes`.
+    """
+    X = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    need = max(int(min_inliers), int(np.ceil(min_share * len(X))), 3)
+    rng = np.random.default_rng(seed)
+    pool = np.arange(len(X))
+    planes = []
+    while len(planes) < max_planes and len(pool) >= need:
+        P = X[pool]
+        tri = rng.integers(0, len(P), (iterations, 3))
+        a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 1e-12
+        if not ok.any():
+            break
+        n = n[ok] / norm[ok, None]
+        off = -np.einsum("ij,ij->i", n, a[ok])
+        counts = (np.abs(P @ n.T + off) <= tol).sum(axis=0)
+        k = int(np.argmax(counts))
+        if counts[k] < need:
+            break
+        normal, c0 = n[k], off[k]
+        for _ in range(2):  # least-squares refit on the inliers
+            inl = np.abs(P @ normal + c0) <= tol
+            centre = P[inl].mean(axis=0)
+            normal = np.linalg.svd(P[inl] - centre, full_matrices=False)[2][-1]
+            c0 = -float(normal @ centre)
+        inl = np.abs(P @ normal + c0) <= tol
+        if inl.sum() < need:
+            break
+        planes.append(np.r_[normal, c0])
+        pool = pool[~inl]
+    heights = None
+    if up is not None and len(X):
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        h = X @ up
+        extent = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
+        heights = np.array([h.min() - 0.02 * extent, h.max() + 0.02 * extent])
+    return ScenePlanes(np.array(planes, dtype=np.float64).reshape(-1, 4), up, heights)
+
+
+def plane_support(planes: ScenePlanes, depth: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray,
+                  yv: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the pixels whose point at camera z ``depth`` (h, w; 0 = none) on the
+    rays ``(xv[j], yv[i], 1)`` lies within ``planes.heights`` (all with a depth when there
+    is no bound)."""
+    if planes.heights is None or planes.up is None:
+        return depth > 0
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    up_c = T[:, :3] @ planes.up  # height = up . R^T (z ray - t) = (R up) . (z ray) - (R up) . t
+    h = depth * (up_c[0] * xv[None, :] + up_c[1] * yv[:, None] + up_c[2]) - float(up_c @ T[:, 3])
+    return (depth > 0) & (h >= planes.heights[0]) & (h <= planes.heights[1])
+
+
+def plane_depths(planes: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray, yv: np.ndarray) -> np.ndarray:
+    """(P, h, w) float32 camera z at which each pixel's ray meets each plane (0 behind the
+    camera or parallel); ``planes`` (P, 4) world ``n . X + c = 0``, pixel rays
+    ``(xv[j], yv[i], 1)`` on the normalised image plane, ``cam_from_world`` (3, 4)."""
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    R, t = T[:, :3], T[:, 3]
+    out = np.zeros((len(planes), len(yv), len(xv)), np.float32)
+    for k, pl in enumerate(np.asarray(planes, dtype=np.float64).reshape(-1, 4)):
+        n_c = R @ pl[:3]  # camera frame: n_c . X_c + c_c = 0
+        c_c = pl[3] - n_c @ t
+        denom = n_c[0] * xv[None, :] + n_c[1] * yv[:, None] + n_c[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = -c_c / denom
+        out[k] = np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    return out
+
+
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                  sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
-                 sparse_depth: Optional[np.ndarray] = None) -> MultiViewResult:
+                 sparse_depth: Optional[np.ndarray] = None, planes: Optional[ScenePlanes] = None) -> MultiViewResult:
     """Photometric refinement of one view's depth against its source views.
 
     Parameters
@@ -669,6 +797,9 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     sparse_depth : (H, W) the view's SfM depth (0 = none), optional: the depth of the
         nearest SfM point (and of the points a few pixels away) becomes a hypothesis, so
         that thin structures between points of the background can be found.
+    planes : :class:`ScenePlanes` (world frame, the poses' units), optional: each plane's
+        depth is a hypothesis of the first round, where its point lies within the planes'
+        height range (a floor seen between objects, a wall behind them).
     K : (3, 3) undistorted intrinsics, pixels. cam_from_world : (3, 4) pose.
     sources : the source views (any sizes and intrinsics), poses in the depth's units.
     params : :class:`MultiViewParams`.
@@ -709,6 +840,18 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         if swept is not None:
             extra.append((_resize_depth(swept, (half.h, half.w)), params.sweep_margin))
         timings["sweep"] = time.perf_counter() - t1
+    n_planes = 0
+    if planes is not None and len(planes):
+        valid = prior_h > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for z in plane_depths(planes.planes, T, half.xv, half.yv):
+                change = np.abs(np.log(z / prior_h))
+                take = valid & (z > 0) & (change > params.plane_min_change) & (change <= params.sweep_max_change)
+                if take.mean() >= 0.01:
+                    take &= plane_support(planes, z, T, half.xv, half.yv)
+                if take.mean() >= 0.01:
+                    extra.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
+                    n_planes += 1
     d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
     timings["search"] = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -750,5 +893,6 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     score[out <= 0] = 0.0
     timings["total"] = time.perf_counter() - t0
     return MultiViewResult(out, score, timings=timings,
-                           info={"sources": len(sources), "textured_share": float(textured_h.mean())})
+                           info={"sources": len(sources), "textured_share": float(textured_h.mean()),
+                                 "planes": n_planes})
 

@@ -510,6 +510,10 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         entries = [e for e in all_entries if e[1] in listed]
     entries = entries if dcfg.max_views is None else entries[: dcfg.max_views]
     mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg, tracks) if dcfg.multiview else None
+    planes = (_scene_planes(tracks, held, stats["median_depth"], dcfg.mv_scene_planes,
+                            world_up([v.cam_from_world for v, _, _ in all_entries if v is not None]))
+              if dcfg.multiview and dcfg.mv_scene_planes else None)
+    planes_digest = None if planes is None else _digest(np.round(planes.planes, 9), planes.heights, planes.up)
     # gravity from every registered camera, so that a subset of views gets the same masks
     up = world_up([v.cam_from_world for v, _, _ in all_entries if v is not None]) if dcfg.sky_mask else None
     records: dict[str, ViewRecord] = {}
@@ -535,6 +539,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             fingerprint = view_fingerprint(view, obs, image_dir / view.name, depth_unit, mask_file)
             if mv is not None:
                 fingerprint["sources"] = mv.fingerprint(view)
+            if planes is not None:
+                fingerprint["planes"] = planes_digest
             if dcfg.sky_mask:  # None too: a view masked under an earlier up is recomputed
                 fingerprint["sky_up"] = None if up is None else _digest(np.round(up, 9))
             t_obs = time.perf_counter() - t0
@@ -552,7 +558,7 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
                                problem or f"its {', '.join(changed)} changed since the previous run")
             yield True, _ViewJob(view=view, name=name, obs=obs, fingerprint=fingerprint, mask_file=mask_file,
                                  sources=mv.sources.get(view.image_id, []) if mv is not None else [],
-                                 t_obs=t_obs, sky_up=up)
+                                 t_obs=t_obs, sky_up=up, planes=planes)
 
     workers, threads = thread_plan(cfg.workers, len(entries))
     # stage objects given through the API cannot travel to other processes
@@ -640,6 +646,7 @@ class _ViewJob:
     sources: list
     t_obs: float = 0.0
     sky_up: Optional[np.ndarray] = None
+    planes: Optional[object] = None  # multiview.ScenePlanes
 
 
 @dataclass
@@ -703,7 +710,8 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
         timings["sky"] = time.perf_counter() - t0
     if dcfg.multiview:
         t0 = time.perf_counter()
-        depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources)
+        depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources,
+                                                       job.planes)
         score_png = export.encode_png(np.round(score * 255).astype(np.uint8))
         timings["multiview"] = time.perf_counter() - t0
     if mask is not None:
@@ -714,6 +722,27 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     timings["encode"] = time.perf_counter() - t0
     return _ViewOutcome(status=DONE, sparse_points=sparse.count, collisions=sparse.n_collisions, depth=depth,
                         depth_png=depth_png, score_png=score_png, mv_info=mv_info, sky=sky_share, timings=timings)
+
+
+#: scene planes: inlier distance as a share of the median SfM depth, and at most this many
+#: points (evenly spaced) go into the RANSAC
+PLANE_TOL = 0.01
+PLANE_MAX_POINTS = 20000
+
+
+def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes: int, up=None):
+    """:class:`~sfm_densify.multiview.ScenePlanes` (world, SfM units) of the points not withheld, preferring those
+    seen by 3 or more images (better triangulated) when there are enough of them."""
+    from .multiview import scene_planes
+
+    keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held))) if held else \
+        np.ones(len(tracks.point_ids), bool)
+    long = keep & (np.diff(tracks.point_start) >= 3)
+    X = tracks.xyz[long if long.sum() >= 200 else keep]
+    X = X[:: max(1, int(np.ceil(len(X) / PLANE_MAX_POINTS)))]
+    planes = scene_planes(X, PLANE_TOL * float(median_depth), max_planes=max_planes, up=up)
+    logger.info("multi-view stage: %d scene plane(s) from %d SfM points", len(planes), len(X))
+    return planes
 
 
 class _MultiViewSources:
@@ -762,7 +791,7 @@ class _SourceImages:
         return SourceView(self._grey[image_id], v.K, v.cam_from_world)
 
     def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
-               cfg: DensifyConfig, source_ids: list):
+               cfg: DensifyConfig, source_ids: list, planes=None):
         """(refined depth (SfM units), photometric score, report entry)."""
         from .multiview import MultiViewParams, refine_depth
 
@@ -784,8 +813,8 @@ class _SourceImages:
                            MultiViewParams(window=d.mv_window + 2, round_windows=(d.mv_window + 2, d.mv_window),
                                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
                                            sweep_planes=d.mv_sweep_planes),
-                           sparse_depth=sparse_depth)
-        info = {"sources": names, "textured": res.info.get("textured_share")}
+                           sparse_depth=sparse_depth, planes=planes)
+        info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0)}
         if problems:
             info["note"] = "unreadable neighbours left out: " + "; ".join(problems)
         return res.depth, res.score, info

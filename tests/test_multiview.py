@@ -87,6 +87,73 @@ def test_a_wall_that_interpolation_pulled_forward_by_30_percent_is_found_by_the_
     assert np.median(np.abs(_inner(off.depth) / _inner(ref.depth) - 1)) > 0.25
 
 
+def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane():
+    """The same wall with the sweep off: the plane fitted to its SfM points (given in the
+    world frame) is tested as a hypothesis and wins; without it the prior stays."""
+    from dataclasses import replace
+
+    from sfm_densify.multiview import MultiViewParams, scene_planes
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 7.0)), CENTERS)
+    ref = views[1]
+    rng = np.random.default_rng(0)
+    wall = np.c_[rng.uniform(-8, 8, 300), rng.uniform(-6, 6, 300), 7.0 + rng.normal(0, 0.005, 300)]
+    planes = scene_planes(wall, tol=0.03)
+    assert len(planes) == 1
+    prior = ref.depth * np.float32(0.7)
+    params = replace(MultiViewParams(), sweep_planes=0)
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), params, planes=planes)
+    err = np.abs(_inner(res.depth) / _inner(ref.depth) - 1)
+    assert np.median(err) < 0.005 and np.mean(err < 0.02) > 0.9
+    assert res.info["planes"] == 1
+    off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), params)
+    assert np.median(np.abs(_inner(off.depth) / _inner(ref.depth) - 1)) > 0.25
+
+
+def test_scene_planes_finds_a_floor_and_a_wall_among_outliers():
+    from sfm_densify.multiview import plane_depths, scene_planes
+
+    rng = np.random.default_rng(1)
+    floor = np.c_[rng.uniform(-5, 5, 600), np.full(600, -1.5), rng.uniform(2, 12, 600)]
+    wall = np.c_[rng.uniform(-5, 5, 300), rng.uniform(-1.5, 3, 300), np.full(300, 12.0)]
+    clutter = rng.uniform([-5, -1.5, 2], [5, 3, 12], (150, 3))
+    pts = np.concatenate([floor, wall, clutter]) + rng.normal(0, 0.01, (1050, 3))
+    found = scene_planes(pts, tol=0.05, max_planes=4, min_share=0.1)
+    assert len(found) == 2  # the clutter holds no plane with 10% of the points
+    planes = found.planes
+    normals = {tuple(np.round(np.abs(pl[:3]), 2)) for pl in planes}
+    assert normals == {(0.0, 1.0, 0.0), (0.0, 0.0, 1.0)}
+    for pl in planes:  # each at its height / distance, within the noise
+        n, c = pl[:3], pl[3]
+        target = -1.5 if abs(n[1]) > 0.9 else 12.0
+        assert abs(-c / n[np.argmax(np.abs(n))] - target) < 0.01
+    again = scene_planes(pts, tol=0.05, max_planes=4, min_share=0.1)
+    np.testing.assert_array_equal(planes, again.planes)
+    # the depth at which a camera's rays meet the plane y = -1.5 (camera y points down, so
+    # the rays that go up, y < 0 on the normalised plane): z = 1.5 / -y
+    T = np.c_[np.eye(3), np.zeros(3)]
+    xv, yv = np.linspace(-0.5, 0.5, 5), np.array([0.2, -0.1, -0.3])
+    floor_plane = [pl for pl in planes if abs(pl[1]) > 0.9]
+    z = plane_depths(np.array(floor_plane), T, xv, yv)[0]
+    assert np.all(z[0] == 0)  # rays that go down never meet it
+    np.testing.assert_allclose(z[1:], np.repeat((1.5 / -yv[1:])[:, None], 5, axis=1), rtol=0.01)
+    # with the world's up (+y, camera y points down: up = -y here), a plane is a hypothesis
+    # only where its point lies within the points' heights, widened by 2% of the extent:
+    # the wall continued below the floor (a facade under the road) is not
+    from sfm_densify.multiview import plane_support
+
+    bounded = scene_planes(pts, tol=0.05, max_planes=4, min_share=0.1, up=np.array([0.0, -1.0, 0.0]))
+    extent = np.linalg.norm(pts.max(0) - pts.min(0))
+    np.testing.assert_allclose(bounded.heights, [-pts[:, 1].max() - 0.02 * extent, -pts[:, 1].min() + 0.02 * extent])
+    k = [i for i, pl in enumerate(planes) if abs(pl[2]) > 0.9][0]
+    yv = np.array([-0.4, 0.0, 0.1, 0.2, 0.4])  # at z = 12: y = 12 yv
+    z = plane_depths(planes[k:k + 1], T, np.zeros(1), yv)[0]
+    inside = plane_support(bounded, z, T, np.zeros(1), yv)[:, 0]
+    lo, hi = -bounded.heights[1], -bounded.heights[0]  # in y
+    np.testing.assert_array_equal(inside, (12 * yv >= lo) & (12 * yv <= hi))
+    assert inside.tolist() == [False, True, True, True, False]
+
+
 def test_sources_of_other_sizes_and_intrinsics_work():
     mesh = scene(quad(-8, 8, -6, 6, 5.0))
     views = render_views(mesh, CENTERS[:2])
