@@ -238,8 +238,9 @@ class DepthConfig(_Section):
     mv_scene_planes: int = option(
         8, "Dominant planes fitted to the SfM points (floors, walls, facades; sequential RANSAC, inliers "
            "within 1% of the median SfM depth) whose depth the multi-view stage tests as a hypothesis in "
-           "every view: a floor seen between objects, which interpolation bridges with the objects' "
-           "depths, gets the floor's own depth where the images agree. 0: off.", unit="planes",
+           "every view, where it moves the depth by 5% to a factor 2.1 and its point lies within the SfM "
+           "points' height range: a floor seen between objects, which interpolation bridges with the "
+           "objects' depths, gets the floor's own depth where the images agree. 0: off.", unit="planes",
         minimum=0, maximum=32)
 
     def __post_init__(self) -> None:

@@ -101,10 +101,11 @@ class MultiViewParams:
         ``sweep_margin``. On 4 views each of two generated
         scenes it lowered REL from 0.1023 to 0.0940 (weak_room) and 0.0296 to 0.0242
         (object) for 0.04 s per 640x480 view.
-    plane_margin, plane_min_change : the scene planes (:func:`scene_planes`, given to
-        :func:`refine_depth`) are hypotheses of the first round where they differ from the
-        current depth by more than ``plane_min_change`` (relative) and at most
-        ``sweep_max_change`` (log depth); each must beat the kept hypothesis by ``plane_margin``.
+    plane_margin, plane_min_change, plane_max_change : the scene planes (:func:`scene_planes`,
+        given to :func:`refine_depth`) are hypotheses of the first round where they differ
+        from the current depth by more than ``plane_min_change`` and at most
+        ``plane_max_change`` (log depth: a factor 1.65); each must beat the kept hypothesis
+        by ``plane_margin``.
     """
 
     window: int = 7
@@ -134,6 +135,7 @@ class MultiViewParams:
     sweep_unique: float = 0.05
     plane_margin: float = 0.02
     plane_min_change: float = 0.05
+    plane_max_change: float = 0.75
 
 
 @dataclass
@@ -677,9 +679,10 @@ class ScenePlanes:
     ----------
     planes : (P, 4) float64 rows ``(n, c)`` with unit normal n: ``n . X + c = 0`` (world
         frame, SfM units).
-    up : (3,) unit up vector of the world (from the cameras), or None.
+    up : (3,) unit up vector of the world: the normal of the first plane within 25 degrees of
+        the cameras' up axis (the ground), else that axis; or None.
     heights : (2,) lowest and highest height (along ``up``) a plane's point may have: the
-        SfM points' range, widened by 2% of the scene's extent; a plane is a hypothesis
+        SfM points' range (0.5th to 99.5th percentile), widened by 2% of the scene's extent; a plane is a hypothesis
         only where a ray meets it within that range, not wherever its infinite extension
         does (a facade continued under the road). None: no bound.
     """
@@ -749,9 +752,16 @@ def scene_planes(points: np.ndarray, tol: float, *, max_planes: int = 8, min_inl
     heights = None
     if up is not None and len(X):
         up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        # the cameras' mean up tilts with their pitch (2 m over a 40 m street at 3
+        # degrees): the first plane within 25 degrees of it (a floor, the ground) gives it
+        for pl in planes:
+            if abs(pl[:3] @ up) > math.cos(math.radians(25)):
+                up = pl[:3] * np.sign(pl[:3] @ up)
+                break
         h = X @ up
-        extent = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
-        heights = np.array([h.min() - 0.02 * extent, h.max() + 0.02 * extent])
+        lo, hi = np.percentile(h, [0.5, 99.5])
+        extent = float(np.linalg.norm(np.percentile(X, 99.5, axis=0) - np.percentile(X, 0.5, axis=0)))
+        heights = np.array([lo - 0.02 * extent, hi + 0.02 * extent])
     return ScenePlanes(np.array(planes, dtype=np.float64).reshape(-1, 4), up, heights)
 
 
@@ -846,7 +856,7 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         with np.errstate(divide="ignore", invalid="ignore"):
             for z in plane_depths(planes.planes, T, half.xv, half.yv):
                 change = np.abs(np.log(z / prior_h))
-                take = valid & (z > 0) & (change > params.plane_min_change) & (change <= params.sweep_max_change)
+                take = valid & (z > 0) & (change > params.plane_min_change) & (change <= params.plane_max_change)
                 if take.mean() >= 0.01:
                     take &= plane_support(planes, z, T, half.xv, half.yv)
                 if take.mean() >= 0.01:

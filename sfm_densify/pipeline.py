@@ -510,12 +510,13 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         entries = [e for e in all_entries if e[1] in listed]
     entries = entries if dcfg.max_views is None else entries[: dcfg.max_views]
     mv = _MultiViewSources(rec, all_entries, entries, image_dir, dcfg, tracks) if dcfg.multiview else None
-    planes = (_scene_planes(tracks, held, stats["median_depth"], dcfg.mv_scene_planes,
-                            world_up([v.cam_from_world for v, _, _ in all_entries if v is not None]))
-              if dcfg.multiview and dcfg.mv_scene_planes else None)
-    planes_digest = None if planes is None else _digest(np.round(planes.planes, 9), planes.heights, planes.up)
+    want_planes = dcfg.multiview and dcfg.mv_scene_planes > 0
     # gravity from every registered camera, so that a subset of views gets the same masks
-    up = world_up([v.cam_from_world for v, _, _ in all_entries if v is not None]) if dcfg.sky_mask else None
+    cam_up = (world_up([v.cam_from_world for v, _, _ in all_entries if v is not None])
+              if dcfg.sky_mask or want_planes else None)
+    up = cam_up if dcfg.sky_mask else None
+    planes = _scene_planes(tracks, held, stats["median_depth"], dcfg.mv_scene_planes, cam_up) if want_planes else None
+    planes_digest = None if planes is None else _digest(np.round(planes.planes, 9), planes.heights, planes.up)
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
     usable: list[View] = []
@@ -731,8 +732,9 @@ PLANE_MAX_POINTS = 20000
 
 
 def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes: int, up=None):
-    """:class:`~sfm_densify.multiview.ScenePlanes` (world, SfM units) of the points not withheld, preferring those
-    seen by 3 or more images (better triangulated) when there are enough of them."""
+    """:class:`~sfm_densify.multiview.ScenePlanes` (world, SfM units) of the points not
+    withheld, preferring those seen by 3 or more images (better triangulated) when there
+    are enough of them; ``up``: the cameras' up axis or None."""
     from .multiview import scene_planes
 
     keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held))) if held else \

@@ -143,8 +143,11 @@ def test_scene_planes_finds_a_floor_and_a_wall_among_outliers():
     from sfm_densify.multiview import plane_support
 
     bounded = scene_planes(pts, tol=0.05, max_planes=4, min_share=0.1, up=np.array([0.0, -1.0, 0.0]))
-    extent = np.linalg.norm(pts.max(0) - pts.min(0))
-    np.testing.assert_allclose(bounded.heights, [-pts[:, 1].max() - 0.02 * extent, -pts[:, 1].min() + 0.02 * extent])
+    assert np.allclose(np.abs(bounded.up), [0, 1, 0], atol=0.01)  # the floor's normal, pointing up
+    assert bounded.up[1] < 0
+    lo, hi = np.percentile(pts @ bounded.up, [0.5, 99.5])
+    extent = np.linalg.norm(np.percentile(pts, 99.5, axis=0) - np.percentile(pts, 0.5, axis=0))
+    np.testing.assert_allclose(bounded.heights, [lo - 0.02 * extent, hi + 0.02 * extent])
     k = [i for i, pl in enumerate(planes) if abs(pl[2]) > 0.9][0]
     yv = np.array([-0.4, 0.0, 0.1, 0.2, 0.4])  # at z = 12: y = 12 yv
     z = plane_depths(planes[k:k + 1], T, np.zeros(1), yv)[0]
