@@ -104,8 +104,8 @@ class MultiViewParams:
     plane_margin, plane_min_change, plane_max_change : the scene planes (:func:`scene_planes`,
         given to :func:`refine_depth`) are hypotheses of the first round where they differ
         from the current depth by more than ``plane_min_change`` and at most
-        ``plane_max_change`` (log depth: a factor 1.65); each must beat the kept hypothesis
-        by ``plane_margin``.
+        ``plane_max_change`` (both in log depth; 0.75 is a factor 2.1); each must beat the
+        kept hypothesis by ``plane_margin``.
     """
 
     window: int = 7
@@ -679,12 +679,13 @@ class ScenePlanes:
     ----------
     planes : (P, 4) float64 rows ``(n, c)`` with unit normal n: ``n . X + c = 0`` (world
         frame, SfM units).
-    up : (3,) unit up vector of the world: the normal of the first plane within 25 degrees of
-        the cameras' up axis (the ground), else that axis; or None.
+    up : (3,) unit up vector of the world: the normal of the first plane within 25 degrees
+        of the cameras' up axis (the ground), else that axis; or None.
     heights : (2,) lowest and highest height (along ``up``) a plane's point may have: the
-        SfM points' range (0.5th to 99.5th percentile), widened by 2% of the scene's extent; a plane is a hypothesis
-        only where a ray meets it within that range, not wherever its infinite extension
-        does (a facade continued under the road). None: no bound.
+        SfM points' range (0.5th to 99.5th percentile), widened by 2% of the scene's
+        extent; a plane is a hypothesis only where a ray meets it within that range, not
+        wherever its infinite extension does (a facade continued under the road). None:
+        no bound.
     """
 
     planes: np.ndarray
@@ -856,9 +857,8 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         with np.errstate(divide="ignore", invalid="ignore"):
             for z in plane_depths(planes.planes, T, half.xv, half.yv):
                 change = np.abs(np.log(z / prior_h))
-                take = valid & (z > 0) & (change > params.plane_min_change) & (change <= params.plane_max_change)
-                if take.mean() >= 0.01:
-                    take &= plane_support(planes, z, T, half.xv, half.yv)
+                take = (valid & (change > params.plane_min_change) & (change <= params.plane_max_change)
+                        & plane_support(planes, z, T, half.xv, half.yv))
                 if take.mean() >= 0.01:
                     extra.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
                     n_planes += 1

@@ -737,8 +737,7 @@ def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes
     are enough of them; ``up``: the cameras' up axis or None."""
     from .multiview import scene_planes
 
-    keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held))) if held else \
-        np.ones(len(tracks.point_ids), bool)
+    keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held)))
     long = keep & (np.diff(tracks.point_start) >= 3)
     X = tracks.xyz[long if long.sum() >= 200 else keep]
     X = X[:: max(1, int(np.ceil(len(X) / PLANE_MAX_POINTS)))]
