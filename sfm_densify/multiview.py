@@ -27,7 +27,8 @@ Method
 * **Cost.** Each source image is warped into the view through the hypothesis depth;
   the normalised cross-correlation (NCC) over a square window is computed with box
   filters (so a hypothesis map costs one warp per pixel and source, whatever the window
-  size). Per pixel, the cost is 1 - NCC averaged over the best 2 sources (occlusions),
+  size). Per pixel, the cost is 1 - NCC averaged over the best 2 sources (occlusions;
+  where only one source sees the window, its cost plus ``few_sources_penalty``),
   plus a truncated prior term ``prior_weight * min(|log(d / d_prior)|, 0.1) / 0.1`` so
   that without texture (reference window variance below ``min_texture``) the prior
   wins, as in planar-prior PatchMatch (ACMP).
@@ -73,6 +74,10 @@ class MultiViewParams:
     prior_weight : weight of the truncated prior term (cost units; the photometric cost
         1 - NCC lies in [0, 2]).
     best_k : sources averaged per pixel (the lowest costs).
+    few_sources_penalty : cost added where fewer than ``best_k`` sources see a window (the
+        mean over those that do counts then); 1.5 or more: such a window carries no
+        evidence. Surfaces seen by the view and one source only (a floor behind objects,
+        the ends of a street) get a depth from that pair instead of keeping the prior.
     min_valid : share of a window that must fall inside a source image.
     min_ncc : a hypothesis replaces the current estimate only with at least this NCC, so
         that without photometric evidence (unrelated images, blur) the input stays.
@@ -136,6 +141,7 @@ class MultiViewParams:
     plane_margin: float = 0.02
     plane_min_change: float = 0.05
     plane_max_change: float = 0.75
+    few_sources_penalty: float = 0.2
 
 
 @dataclass
@@ -418,13 +424,14 @@ def _warp_products(depth, xv, yv, M, e, src, ref, out):
 
 
 @nb.njit(parallel=True, **_JIT)
-def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, out_cost, out_ncc, textured):
+def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, out_cost, out_ncc, textured):
     """Per-pixel photometric cost from the box means of each source.
 
     sums : (n_src, h, w, 4) window means of S, S*S, S*ref and the validity mask.
-    out_cost : the mean of the ``best_k`` lowest (1 - NCC); 1.5 when fewer than that many
-    sources see enough of the window (or the window leaves the image): no reliable
-    evidence; 1.0 where the reference window is texture-less (no information).
+    out_cost : the mean of the ``best_k`` lowest (1 - NCC); where fewer sources see enough
+    of the window, the mean over those that do plus ``few_penalty`` (>= 1.5: off); 1.5
+    where none does (or the window leaves the image): no evidence; 1.0 where the
+    reference window is texture-less (no information).
     out_ncc : the matching mean NCC (0 without evidence).
     """
     n_src = sums.shape[0]
@@ -463,14 +470,22 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, out_cost, out
                     c[b + 1] = c[b]
                     b -= 1
                 c[b + 1] = v
+            kk = k
+            pen = 0.0
             if c[k - 1] >= 1.5:
-                out_cost[i, j] = 1.5
-                out_ncc[i, j] = 0.0
-                continue
+                if c[0] >= 1.5 or few_penalty >= 1.5:
+                    out_cost[i, j] = 1.5
+                    out_ncc[i, j] = 0.0
+                    continue
+                # fewer sources than best_k see the window: the ones that do, at a penalty
+                kk = 1
+                while kk < k and c[kk] < 1.5:
+                    kk += 1
+                pen = few_penalty
             acc = 0.0
-            for s in range(k):
+            for s in range(kk):
                 acc += c[s]
-            acc /= k
+            acc = acc / kk + pen
             out_cost[i, j] = acc
             out_ncc[i, j] = max(0.0, 1.0 - acc)
 
@@ -525,7 +540,7 @@ class _Level:
             cv2.boxFilter(self.products, cv2.CV_32F, self.ksize, dst=self.sums[s], normalize=True,
                           borderType=cv2.BORDER_REFLECT)
         _cost(self.mean_r, self.var_r, self.sums, params.best_k, params.min_valid, params.min_texture ** 2,
-              self.ksize[0] // 2, cost, ncc, textured)
+              self.ksize[0] // 2, params.few_sources_penalty, cost, ncc, textured)
 
 
 

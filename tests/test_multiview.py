@@ -33,6 +33,28 @@ def test_a_textured_plane_whose_prior_is_off_by_10_percent_is_corrected():
     assert res.info["sources"] == 2
 
 
+
+def test_a_plane_seen_by_one_source_only_is_corrected_at_a_penalty():
+    import dataclasses
+
+    from sfm_densify.multiview import MultiViewParams
+
+    # the third camera looks past the plane: of the two sources only one sees it
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), [CENTERS[0], CENTERS[1], [12.0, 0.0, 0.0]])
+    ref = views[1]
+    assert not np.any(views[2].depth > 0)
+    prior = ref.depth * np.float32(1.1)
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    err = np.abs(_inner(res.depth) / _inner(ref.depth) - 1)
+    assert res.info["sources"] == 2
+    assert np.median(err) < 0.005 and np.percentile(err, 90) < 0.01
+    # the score carries the penalty: one source is weaker evidence than two
+    penalty = MultiViewParams().few_sources_penalty
+    assert 0.8 - penalty < np.median(_inner(res.score)) <= 1.0 - penalty + 1e-6
+    off = dataclasses.replace(MultiViewParams(), few_sources_penalty=1.5)
+    res_off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), off)
+    np.testing.assert_array_equal(res_off.depth, prior)  # one of two sources: no evidence
+
 def test_a_textureless_plane_keeps_its_prior():
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0, strength=0.0)), CENTERS)
     ref = views[1]
