@@ -86,7 +86,12 @@ class MultiViewParams:
     scale : working resolution of the search, a fraction of the view's.
     round_scales : per search round, the factors the current estimate is scaled by.
     round_shifts : per search round, the distances (pixels of the working resolution) the
-        current estimate is shifted by, in 8 directions.
+        current estimate is shifted by.
+    round_directions : per search round, the directions of those shifts: 4 (up, down,
+        left, right) or 8 (and the diagonals). Diagonals cost 8 evaluations per round and
+        measured no better (see the README).
+    sfm_directions : directions (4 or 8) in which the nearest SfM point's depth map is
+        also shifted by 3 pixels.
     round_windows : per search round, the NCC window (the first wider: fewer ambiguous
         matches on smooth texture; the last narrower: depth edges placed more precisely).
     subsample_steps : relative depth changes whose costs a parabola is fitted through after
@@ -122,7 +127,9 @@ class MultiViewParams:
     margin: float = 0.02
     scale: float = 0.5
     round_scales: tuple = ((0.9, 0.95, 1.05, 1.1), (0.985, 1.015))
-    round_shifts: tuple = ((1, 3, 8), (1, 2))
+    round_shifts: tuple = ((1, 3, 8), (1, 2, 3))
+    round_directions: tuple = (4, 4)
+    sfm_directions: int = 4
     round_windows: tuple = (7, 5)
     subsample_steps: tuple = (-0.01, -0.005, 0.0, 0.005, 0.01)
     full_steps: tuple = ()
@@ -142,6 +149,11 @@ class MultiViewParams:
     plane_min_change: float = 0.05
     plane_max_change: float = 0.75
     few_sources_penalty: float = 0.2
+
+    def __post_init__(self) -> None:
+        for n in tuple(self.round_directions) + (self.sfm_directions,):
+            if n not in (4, 8):
+                raise ValueError(f"shift directions must be 4 or 8, got {n}")
 
 
 @dataclass
@@ -597,15 +609,16 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
     textured = np.empty((h, w), np.bool_)
     current = init.astype(np.float32)
     best_ncc = np.zeros((h, w), np.float32)
-    for r, (scales, shifts, window) in enumerate(zip(params.round_scales, params.round_shifts,
-                                                     params.round_windows)):
+    for r, (scales, shifts, n_dirs, window) in enumerate(zip(params.round_scales, params.round_shifts,
+                                                             params.round_directions, params.round_windows)):
         level.set_window(window)
         best_cost = np.full((h, w), np.inf, np.float32)
         best_depth = current.copy()
         # scaled copies refine the estimate in place; shifted copies and the extra maps bring
         # depths from elsewhere and must beat the kept hypothesis by the margin
         hyps = [(current, 0.0)] + [(current * np.float32(s), 0.0) for s in scales]
-        hyps += [(_shifted(current, dy * k, dx * k), params.margin) for k in shifts for dy, dx in _DIRECTIONS]
+        hyps += [(_shifted(current, dy * k, dx * k), params.margin) for k in shifts
+                 for dy, dx in _DIRECTIONS[:n_dirs]]
         if r == 0:
             hyps += list(extra)
         for hyp, margin in hyps:
@@ -858,7 +871,7 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         known = np.isfinite(sparse_depth) & (sparse_depth > 0)
         nearest = _resize_depth(np.where(depth > 0, nearest_fill(sparse_depth, known), 0).astype(np.float32),
                                 (half.h, half.w))
-        maps = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS]
+        maps = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS[:params.sfm_directions]]
         extra = [(m, params.margin) for m in maps]
     if params.sweep_planes:
         t1 = time.perf_counter()

@@ -1,14 +1,16 @@
 """The multi-view photometric stage and the fusion checks, against known geometry."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pycolmap
+import pytest
 
 import sfm_densify
 from helpers.planes import quad, render_views, scene
 from sfm_densify.fusion import FilterRule, check_view
-from sfm_densify.multiview import SourceView, refine_depth, to_grey
+from sfm_densify.multiview import MultiViewParams, SourceView, refine_depth, to_grey
 from sfm_densify.report import read_view_records
 
 CENTERS = ([-0.35, 0.0, 0.0], [0.0, 0.0, 0.0], [0.35, 0.05, 0.0])
@@ -35,10 +37,6 @@ def test_a_textured_plane_whose_prior_is_off_by_10_percent_is_corrected():
 
 
 def test_a_plane_seen_by_one_source_only_is_corrected_at_a_penalty():
-    import dataclasses
-
-    from sfm_densify.multiview import MultiViewParams
-
     # the third camera looks past the plane: of the two sources only one sees it
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), [CENTERS[0], CENTERS[1], [12.0, 0.0, 0.0]])
     ref = views[1]
@@ -274,3 +272,11 @@ def test_a_surface_only_one_depth_map_holds_is_kept_twice_when_the_images_agree(
         assert (len(pts) > 1000) == expect_points
         if expect_points:
             assert np.percentile(np.abs(pts[:, 2] - 5.0), 95) < 0.05
+
+
+def test_shift_directions_other_than_4_or_8_are_refused():
+    assert MultiViewParams(round_directions=(8, 4)).round_directions == (8, 4)
+    with pytest.raises(ValueError, match="4 or 8"):
+        MultiViewParams(round_directions=(4, 6))
+    with pytest.raises(ValueError, match="4 or 8"):
+        MultiViewParams(sfm_directions=2)
