@@ -10,7 +10,7 @@ Method
   (:func:`select_sources`). Any registered view may serve as a source.
 * **Hypotheses as whole maps.** A hypothesis is a depth map of the view. The search
   tests, per pixel, the current estimate, the current estimate scaled by a few factors
-  (refinement) and the current estimate shifted by a few pixels in 8 directions
+  (refinement) and the current estimate shifted by a few pixels up, down, left and right
   (propagation: at a depth edge that interpolation smeared, the depth of the region a
   few pixels away, on either side, is a candidate). A window's pixels each take their
   own depth from the hypothesis map, so a window follows the surface's shape (slanted
