@@ -78,7 +78,10 @@ class MultiViewParams:
         mean over those that do counts then); 1.5 or more: such a window carries no
         evidence. Surfaces seen by the view and one source only (a floor behind objects,
         the ends of a street) get a depth from that pair instead of keeping the prior.
-    min_valid : share of a window that must fall inside a source image.
+    min_valid : share of a window that must fall inside a source image (with a depth) for
+        that source to count. The reference mean and variance are the whole window's, so
+        a partly covered window's NCC is biased: 0.9 measured better than 0.75 on every
+        generated scene but the standard one (recall -0.002) and on lund.
     min_ncc : a hypothesis replaces the current estimate only with at least this NCC, so
         that without photometric evidence (unrelated images, blur) the input stays.
     margin : a shifted or extra hypothesis (depth brought from elsewhere) replaces the kept
@@ -122,7 +125,7 @@ class MultiViewParams:
     min_texture: float = 2.0
     prior_weight: float = 0.05
     best_k: int = 2
-    min_valid: float = 0.75
+    min_valid: float = 0.9
     min_ncc: float = 0.3
     margin: float = 0.02
     scale: float = 0.5
