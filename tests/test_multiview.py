@@ -35,7 +35,6 @@ def test_a_textured_plane_whose_prior_is_off_by_10_percent_is_corrected():
     assert res.info["sources"] == 2
 
 
-
 def test_a_plane_seen_by_one_source_only_is_corrected_at_a_penalty():
     # the third camera looks past the plane: of the two sources only one sees it
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), [CENTERS[0], CENTERS[1], [12.0, 0.0, 0.0]])
@@ -52,6 +51,7 @@ def test_a_plane_seen_by_one_source_only_is_corrected_at_a_penalty():
     off = dataclasses.replace(MultiViewParams(), few_sources_penalty=1.5)
     res_off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), off)
     np.testing.assert_array_equal(res_off.depth, prior)  # one of two sources: no evidence
+
 
 def test_a_textureless_plane_keeps_its_prior():
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0, strength=0.0)), CENTERS)
