@@ -143,7 +143,7 @@ class MultiViewParams:
     sweep_scale: float = 0.25
     sweep_window: int = 7
     sweep_range: tuple = (0.6, 1.6)
-    sweep_min_ncc: float = 0.5
+    sweep_min_ncc: float = 0.4
     sweep_min_change: float = 0.05
     sweep_max_change: float = 1.0
     sweep_margin: float = 0.05
