@@ -485,22 +485,18 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
                     c[b + 1] = c[b]
                     b -= 1
                 c[b + 1] = v
-            kk = k
-            pen = 0.0
-            if c[k - 1] >= 1.5:
-                if c[0] >= 1.5 or few_penalty >= 1.5:
-                    out_cost[i, j] = 1.5
-                    out_ncc[i, j] = 0.0
-                    continue
-                # fewer sources than best_k see the window: the ones that do, at a penalty
-                kk = 1
-                while kk < k and c[kk] < 1.5:
-                    kk += 1
-                pen = few_penalty
+            n_ok = 0  # sources (of the best k) that see the window
+            while n_ok < k and c[n_ok] < 1.5:
+                n_ok += 1
+            if n_ok == 0 or (n_ok < k and few_penalty >= 1.5):
+                out_cost[i, j] = 1.5
+                out_ncc[i, j] = 0.0
+                continue
             acc = 0.0
-            for s in range(kk):
+            for s in range(n_ok):
                 acc += c[s]
-            acc = acc / kk + pen
+            # fewer sources than best_k see the window: the ones that do, at a penalty
+            acc = acc / n_ok + (few_penalty if n_ok < k else 0.0)
             out_cost[i, j] = acc
             out_ncc[i, j] = max(0.0, 1.0 - acc)
 
@@ -578,6 +574,7 @@ def _resize_depth(d: np.ndarray, size: tuple) -> np.ndarray:
                       interpolation=cv2.INTER_NEAREST)
 
 
+# the 4 axis directions first: ``_DIRECTIONS[:4]`` are the shifts without diagonals
 _DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 
 
@@ -792,7 +789,8 @@ def scene_planes(points: np.ndarray, tol: float, *, max_planes: int = 8, min_inl
                 break
         h = X @ up
         lo, hi = np.percentile(h, [0.5, 99.5])
-        extent = float(np.linalg.norm(np.percentile(X, 99.5, axis=0) - np.percentile(X, 0.5, axis=0)))
+        x_lo, x_hi = np.percentile(X, [0.5, 99.5], axis=0)
+        extent = float(np.linalg.norm(x_hi - x_lo))
         heights = np.array([lo - 0.02 * extent, hi + 0.02 * extent])
     return ScenePlanes(np.array(planes, dtype=np.float64).reshape(-1, 4), up, heights)
 
