@@ -15,8 +15,9 @@ Prints three tables:
    (sigma 2 px), with 2% multiplicative noise, and 1,000 random points of its ground
    truth: median wall time of ``poisson_align`` (default rtol; each call after other
    arrays were made and freed, as in the pipeline), its iterations, the worst |log
-   depth| difference to the direct solve, and the same solve allocating fresh arrays on
-   every call (as before the per-thread buffers), in the same run.
+   depth| difference to the direct solve; the same at the previous default rtol 1e-5, and
+   the same solve allocating fresh arrays on every call (as before the per-thread
+   buffers), in the same run.
 
 The view is ``ldcm_sample_1`` of ../shared/data/rgbd when present (ground truth +
 image), otherwise a synthetic scene; the prior is the ground truth bent by a smooth
@@ -151,7 +152,7 @@ def compile_time() -> str:
 
 
 def exactness_table(gt, img, prior, quick):
-    print("\n== Exactness: multigrid (default rtol 1e-5) vs direct spsolve, same system ==")
+    print("\n== Exactness: multigrid (default rtol 1e-4) vs direct spsolve, same system ==")
     print(f"{'pattern':<10}{'points':>8}{'variant':>14}{'iters':>7}{'max|dlog|':>12}  result")
     rows = []
     counts = (1, 2, 100, 5000)
@@ -276,16 +277,17 @@ def real_prior_table(data: Path, repeat: int) -> None:
     from sfm_densify.align import poisson as P
 
     print(f"{'sample':<16}{'size':>9}{'points':>7}{'median ms':>10}{'iters':>6}{'max|dlog|':>11}"
-          f"{'fresh arrays ms':>16}{'ratio':>7}")
+          f"{'rtol 1e-5 ms':>13}{'iters':>6}{'max|dlog|':>11}{'ratio':>7}{'fresh arrays ms':>16}{'ratio':>7}")
     for k in (1, 2, 3, 5):
         if not (data / f"ldcm_sample_{k}" / "gt_depth.npy").exists():
             print(f"ldcm_sample_{k}: not found, skipped")
             continue
         prior, s = real_prior_case(data, k)
         out, info = poisson_align(prior, s, return_info=True)
+        tight, info_t = poisson_align(prior, s, rtol=1e-5, return_info=True)
         ref = poisson_align(prior, s, solver="direct")
-        dl = logdiff(out, ref)
         t_new = _timed_between_other_work(lambda: poisson_align(prior, s), repeat)
+        t_tight = _timed_between_other_work(lambda: poisson_align(prior, s, rtol=1e-5), repeat)
 
         def fresh():  # the same call with new arrays each time (the buffers of 61c4c47)
             P._local.held = None
@@ -293,8 +295,10 @@ def real_prior_table(data: Path, repeat: int) -> None:
 
         t_fresh = _timed_between_other_work(fresh, repeat)
         print(f"ldcm_sample_{k:<4}{prior.shape[0]:>5}x{prior.shape[1]:<4}{int((s > 0).sum()):>7}{t_new * 1e3:>10.1f}"
-              f"{info['iterations']:>6}{dl:>11.1e}{t_fresh * 1e3:>16.1f}{t_fresh / t_new:>7.2f}x")
-    print("(goal of issue 11: <= 20 ms per view, within 1e-4 in log depth of the direct solve)")
+              f"{info['iterations']:>6}{logdiff(out, ref):>11.1e}{t_tight * 1e3:>13.1f}{info_t['iterations']:>6}"
+              f"{logdiff(tight, ref):>11.1e}{t_tight / t_new:>7.2f}x{t_fresh * 1e3:>16.1f}{t_fresh / t_new:>7.2f}x")
+    print("(default rtol 1e-4 against the previous default 1e-5, and against fresh arrays per call; "
+          "goal of issue 11: <= 20 ms per view, within 1e-4 in log depth of the direct solve)")
 
 
 def main():

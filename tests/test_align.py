@@ -278,9 +278,11 @@ def test_anchor_radius_reduces_spikes():
     disk = poisson_align(prior, sparse, anchor_radius=3.0)
     rel = lambda d: np.mean(np.abs(d - truth) / truth)  # noqa: E731
     assert rel(disk) < rel(pt)
-    # the disk objective also agrees between solvers
+    # the disk objective also agrees between solvers: within the default rtol's bound of
+    # 1e-4 in log depth, and to 1e-5 with a tighter rtol
     ref = poisson_align(prior, sparse, anchor_radius=3.0, solver="direct")
-    assert _logdiff(disk, ref) < 1e-5
+    assert _logdiff(disk, ref) < 1e-4
+    assert _logdiff(poisson_align(prior, sparse, anchor_radius=3.0, rtol=1e-6), ref) < 1e-5
 
 
 # ------------------------------------------------------------------ LWLR

@@ -149,22 +149,40 @@ class PoissonSystem:
 
 
 @nb.njit(**_JIT)
-def _assemble(vm, conf, has_conf, eps, F, CX, CY, D):
-    """Padded edge weights CX, CY (c_pq = (c_p + c_q) / 2 between valid 4-neighbours),
-    D = eps on valid pixels (outputs zero-initialised); F (the log prior) is set to 0
-    outside ``vm``."""
+def _assemble(vm, rel, a, b, floor, c, conf, has_conf, eps, F, CX, CY, D):
+    """F = log(max(a * rel + b, floor)) + c on ``vm`` and 0 elsewhere (the log prior, in one
+    pass: numpy's float64 log alone took 3 ms per 480x640 view); padded edge weights CX, CY
+    (c_pq = (c_p + c_q) / 2 between valid 4-neighbours), D = eps on valid pixels (outputs
+    zero-initialised). Row loops without branches on the edges, so that they vectorise."""
     H, W = vm.shape
     for i in range(H):
+        v = vm[i]
+        r = rel[i]
+        f = F[i]
         for j in range(W):
-            if not vm[i, j]:
-                F[i, j] = 0.0
-                continue
-            D[i + 1, j + 1] = eps
-            c = conf[i, j] if has_conf else 1.0
-            if j + 1 < W and vm[i, j + 1]:
-                CX[i + 1, j + 1] = 0.5 * (c + (conf[i, j + 1] if has_conf else 1.0))
-            if i + 1 < H and vm[i + 1, j]:
-                CY[i + 1, j + 1] = 0.5 * (c + (conf[i + 1, j] if has_conf else 1.0))
+            f[j] = math.log(max(a * r[j] + b, floor)) + c if v[j] else 0.0
+        d = D[i + 1]
+        for j in range(W):
+            d[j + 1] = eps * v[j]
+        cx = CX[i + 1]
+        if has_conf:
+            cr = conf[i]
+            for j in range(W - 1):
+                cx[j + 1] = 0.5 * (cr[j] + cr[j + 1]) * (v[j] & v[j + 1])
+        else:
+            for j in range(W - 1):
+                cx[j + 1] = np.float32(v[j] & v[j + 1])
+        if i + 1 < H:
+            vn = vm[i + 1]
+            cy = CY[i + 1]
+            if has_conf:
+                cr = conf[i]
+                cn = conf[i + 1]
+                for j in range(W):
+                    cy[j + 1] = 0.5 * (cr[j] + cn[j]) * (v[j] & vn[j])
+            else:
+                for j in range(W):
+                    cy[j + 1] = np.float32(v[j] & vn[j])
 
 
 @nb.njit(**_JIT)
@@ -233,7 +251,7 @@ def poisson_system(
     if weights is not None:
         w_full = point_weights(weights, (H, W), m)
         m &= w_full > 0
-    ys, xs = np.nonzero(m)
+    ys, xs = np.divmod(np.flatnonzero(m), W)  # np.nonzero of a 2-D mask is 10x slower
     n = len(ys)
     if n == 0:
         raise ValueError("poisson_align: no sparse point with a valid prior value (and weight > 0)")
@@ -280,16 +298,11 @@ def poisson_system(
         f, cx_p, cy_p, d_p, b_p = (_arrays[k] for k in ("f", "cx_p", "cy_p", "d_p", "b_p"))
         for a in (cx_p, cy_p, d_p, b_p):
             a.fill(0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        if global_fit:
-            np.multiply(relative_depth, alpha, out=f)
-            f += beta
-            np.maximum(f, floor, out=f)
-            np.log(f, out=f)
-        else:
-            np.log(relative_depth, out=f)
-            f += logscale
-    _assemble(vm, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
+    if global_fit:
+        a, b, c = float(alpha), float(beta), 0.0
+    else:
+        a, b, c, floor = 1.0, 0.0, logscale, 0.0  # vm holds only pixels with relative_depth > 0
+    _assemble(vm, relative_depth, a, b, float(floor), c, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
     res = np.log(s_pts) - f[ys, xs]  # log residuals at the anchors
     oy, ox = _footprint(anchor_radius) if anchor_radius > 0 else (np.zeros(1, np.int64),) * 2
     _scatter_anchors(d_p, b_p, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
@@ -302,7 +315,7 @@ def solve_poisson_system(
     system: PoissonSystem,
     *,
     solver: str = "multigrid",
-    rtol: float = 1e-5,
+    rtol: float = 1e-4,
     maxiter: int = 200,
     coarsest: int = 100,
     edge_scale: float = 0.5,
@@ -410,7 +423,7 @@ def poisson_align(
     anchor_radius: float = 0.0,
     global_fit: bool = True,
     solver: str = "multigrid",
-    rtol: float = 1e-5,
+    rtol: float = 1e-4,
     return_info: bool = False,
     **solver_options,
 ):
@@ -448,9 +461,10 @@ def poisson_align(
     solver : {"multigrid", "direct"}
         See :func:`solve_poisson_system`; ``solver_options`` are passed on to it.
     rtol : float
-        Relative residual of the multigrid solve (see :func:`solve_poisson_system`); the
-        default keeps the log depth within a few 1e-6 of the direct solve (measured in
-        ``bench/bench_align_speed.py``).
+        Relative residual of the multigrid solve (see :func:`solve_poisson_system`). The
+        default 1e-4 keeps the log depth within 4e-5 of the direct solve on every pattern
+        and variant of ``bench/bench_align_speed.py`` (1e-5: within 3e-6, two more
+        iterations, about 8 ms more per 480x640 view with a real prior).
     return_info : bool
         Also return a dict (alpha, beta, n_points, solver info, timings in seconds).
 
