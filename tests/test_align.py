@@ -312,3 +312,22 @@ def test_lwlr_adapts_locally():
     assert np.median(err[:, far]) < 1e-6
     glob = global_align(prior, _sparse(truth, ys, xs))
     assert np.median(np.abs(glob[0] * prior + glob[1] - truth) / truth) > 0.05
+
+
+def test_solve_skipped_when_the_prior_passes_through_the_points():
+    # a prior that the sparse points lie on (up to float32 rounding, as the embedded
+    # interpolation gives): the correction is bounded by the largest anchor residual, so
+    # the solve is skipped and the result equals the direct solve to that bound
+    truth = _scene(64, 80).astype(np.float32)
+    ys, xs = _points(64, 80, 40, seed=3)
+    sparse = _sparse(truth, ys, xs)
+    out, info = poisson_align(truth, sparse, return_info=True)
+    assert info["iterations"] == 0 and info["solver"].startswith("none (anchors within")
+    ref = poisson_align(truth, sparse, solver="direct")
+    assert _logdiff(out, ref) < 1e-6
+    # a prior 1% off at one point: residuals above the bound, the solver runs and agrees
+    bent = truth.copy()
+    bent[ys[0], xs[0]] *= 1.01
+    out, info = poisson_align(bent, sparse, return_info=True)
+    assert info["iterations"] > 0
+    assert _logdiff(out, poisson_align(bent, sparse, solver="direct")) < 1e-4

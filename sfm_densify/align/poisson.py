@@ -116,6 +116,9 @@ class PoissonSystem:
     valid : (H, W) bool pixels solved for.
     alpha, beta : the global fit, depth space (S ~ alpha * D_r + beta).
     n_points : anchors used.
+    max_residual : largest |log S_i - f_i| over the anchors: the correction r is bounded by it
+        everywhere (the system matrix is a diagonally dominant M-matrix and b = diag(lam w) res,
+        so r is a weighted average of the anchor residuals and 0).
 
     The weights are stored in float32 (relative rounding below 6e-8); both solvers
     solve the system with these rounded values.
@@ -130,6 +133,7 @@ class PoissonSystem:
     alpha: float
     beta: float
     n_points: int
+    max_residual: float = math.inf
 
     @property
     def cx(self) -> np.ndarray:
@@ -308,7 +312,7 @@ def poisson_system(
     _scatter_anchors(d_p, b_p, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
                      oy, ox)
     return PoissonSystem(f=f, cx_p=cx_p, cy_p=cy_p, d_p=d_p, b_p=b_p, valid=vm, alpha=float(alpha),
-                         beta=float(beta), n_points=n)
+                         beta=float(beta), n_points=n, max_residual=float(np.abs(res).max()))
 
 
 def solve_poisson_system(
@@ -424,6 +428,7 @@ def poisson_align(
     global_fit: bool = True,
     solver: str = "multigrid",
     rtol: float = 1e-4,
+    skip_below: float = 1e-6,
     return_info: bool = False,
     **solver_options,
 ):
@@ -465,6 +470,11 @@ def poisson_align(
         default 1e-4 keeps the log depth within 4e-5 of the direct solve on every pattern
         and variant of ``bench/bench_align_speed.py`` (1e-5: within 3e-6, two more
         iterations, about 8 ms more per 480x640 view with a real prior).
+    skip_below : float
+        No solve where every anchor's log residual to the global fit is at most this: the
+        correction is bounded by the largest one (:class:`PoissonSystem`), so the result is
+        the global fit within ``skip_below`` in log depth. The embedded prior interpolates
+        the sparse points, and its residuals stay below 4e-7 (float32 rounding).
     return_info : bool
         Also return a dict (alpha, beta, n_points, solver info, timings in seconds).
 
@@ -497,6 +507,12 @@ def poisson_align(
         r_p = np.zeros((H + 2, W + 2))
         info = dict(solver="none (one point: scale-only fit)", iterations=0, levels=0,
                     seconds=0.0)
+    elif system.max_residual <= skip_below:
+        # |r| <= max_residual everywhere: the global fit already passes through the points
+        # (a prior interpolated from them, as the embedded one is)
+        r_p = np.zeros((H + 2, W + 2))
+        info = dict(solver=f"none (anchors within {skip_below:g} of the global fit)", iterations=0,
+                    levels=0, seconds=0.0)
     else:
         r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, _workspace=workspace,
                                          **solver_options)
