@@ -448,57 +448,72 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
     where none does (or the window leaves the image): no evidence; 1.0 where the
     reference window is texture-less (no information).
     out_ncc : the matching mean NCC (0 without evidence).
+
+    float32 arithmetic, one source's row at a time in a loop without branches (so that
+    it vectorises), then the best ``best_k`` per pixel.
     """
     n_src = sums.shape[0]
     h, w = mean_r.shape
     k = min(best_k, n_src)
+    one = np.float32(1.0)
+    tiny = np.float32(1e-6)
+    none = np.float32(1.5)
+    mv = np.float32(min_valid)
     for i in nb.prange(h):
-        c = np.empty(n_src)
+        c = np.empty((n_src, w), np.float32)
+        top = np.empty(max(k, 1), np.float32)
+        mr = mean_r[i]
+        vr = var_r[i]
+        for s in range(n_src):
+            row = sums[s, i]
+            cs = c[s]
+            for j in range(w):
+                vm = row[j, 3]
+                inv = one / max(vm, tiny)
+                ms = row[j, 0] * inv
+                vs = row[j, 1] * inv - ms * ms
+                cov = row[j, 2] * inv - ms * mr[j]
+                ncc = cov / np.sqrt(max(vs, tiny) * max(vr[j], tiny))
+                v = one - min(one, max(-one, ncc))
+                cs[j] = v if (vm >= mv and vs > tiny) else none
+        oc = out_cost[i]
+        on = out_ncc[i]
+        tx = textured[i]
+        inside = border <= i < h - border
         for j in range(w):
-            tex = var_r[i, j] >= min_var
-            textured[i, j] = tex
-            if i < border or j < border or i >= h - border or j >= w - border:
-                out_cost[i, j] = 1.5
-                out_ncc[i, j] = 0.0
+            tex = vr[j] >= min_var
+            tx[j] = tex
+            if not (inside and border <= j < w - border):
+                oc[j] = none
+                on[j] = 0.0
                 continue
             if not tex:
-                out_cost[i, j] = 1.0
-                out_ncc[i, j] = 0.0
+                oc[j] = one
+                on[j] = 0.0
                 continue
-            for s in range(n_src):
-                vm = sums[s, i, j, 3]
-                c[s] = 1.5
-                if vm < min_valid:
-                    continue
-                ms = sums[s, i, j, 0] / vm
-                vs = sums[s, i, j, 1] / vm - ms * ms
-                cov = sums[s, i, j, 2] / vm - ms * mean_r[i, j]
-                if vs <= 1e-6:
-                    continue
-                ncc = cov / math.sqrt(vs * var_r[i, j])
-                c[s] = 1.0 - min(1.0, max(-1.0, ncc))
-            # insertion sort of the few per-source costs (np.sort allocates per call)
-            for a in range(1, n_src):
-                v = c[a]
-                b = a - 1
-                while b >= 0 and c[b] > v:
-                    c[b + 1] = c[b]
-                    b -= 1
-                c[b + 1] = v
+            for t in range(k):
+                top[t] = none
+            for s in range(n_src):  # insertion into the k lowest
+                v = c[s, j]
+                if v < top[k - 1]:
+                    b = k - 1
+                    while b > 0 and top[b - 1] > v:
+                        top[b] = top[b - 1]
+                        b -= 1
+                    top[b] = v
             n_ok = 0  # sources (of the best k) that see the window
-            while n_ok < k and c[n_ok] < 1.5:
+            acc = np.float32(0.0)
+            while n_ok < k and top[n_ok] < none:
+                acc += top[n_ok]
                 n_ok += 1
             if n_ok == 0 or (n_ok < k and few_penalty >= 1.5):
-                out_cost[i, j] = 1.5
-                out_ncc[i, j] = 0.0
+                oc[j] = none
+                on[j] = 0.0
                 continue
-            acc = 0.0
-            for s in range(n_ok):
-                acc += c[s]
             # fewer sources than best_k see the window: the ones that do, at a penalty
-            acc = acc / n_ok + (few_penalty if n_ok < k else 0.0)
-            out_cost[i, j] = acc
-            out_ncc[i, j] = max(0.0, 1.0 - acc)
+            acc = acc / n_ok + (np.float32(few_penalty) if n_ok < k else np.float32(0.0))
+            oc[j] = acc
+            on[j] = max(np.float32(0.0), one - acc)
 
 
 class _Level:
