@@ -458,7 +458,6 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
     one = np.float32(1.0)
     tiny = np.float32(1e-6)
     none = np.float32(1.5)
-    mv = np.float32(min_valid)
     for i in nb.prange(h):
         c = np.empty((n_src, w), np.float32)
         top = np.empty(max(k, 1), np.float32)
@@ -475,7 +474,7 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
                 cov = row[j, 2] * inv - ms * mr[j]
                 ncc = cov / np.sqrt(max(vs, tiny) * max(vr[j], tiny))
                 v = one - min(one, max(-one, ncc))
-                cs[j] = v if (vm >= mv and vs > tiny) else none
+                cs[j] = v if (vm >= min_valid and vs > tiny) else none
         oc = out_cost[i]
         on = out_ncc[i]
         tx = textured[i]

@@ -471,10 +471,11 @@ def poisson_align(
         and variant of ``bench/bench_align_speed.py`` (1e-5: within 3e-6, two more
         iterations, about 8 ms more per 480x640 view with a real prior).
     skip_below : float
-        No solve where every anchor's log residual to the global fit is at most this: the
-        correction is bounded by the largest one (:class:`PoissonSystem`), so the result is
-        the global fit within ``skip_below`` in log depth. The embedded prior interpolates
-        the sparse points, and its residuals stay below 4e-7 (float32 rounding).
+        No multigrid solve where every anchor's log residual to the global fit is at most
+        this: the correction is bounded by the largest one (:class:`PoissonSystem`), so the
+        result is the global fit within ``skip_below`` in log depth. The embedded prior
+        interpolates the sparse points, and its residuals stay below 4e-7 (float32
+        rounding). ``solver="direct"`` always solves.
     return_info : bool
         Also return a dict (alpha, beta, n_points, solver info, timings in seconds).
 
@@ -507,9 +508,10 @@ def poisson_align(
         r_p = np.zeros((H + 2, W + 2))
         info = dict(solver="none (one point: scale-only fit)", iterations=0, levels=0,
                     seconds=0.0)
-    elif system.max_residual <= skip_below:
+    elif solver == "multigrid" and system.max_residual <= skip_below:
         # |r| <= max_residual everywhere: the global fit already passes through the points
-        # (a prior interpolated from them, as the embedded one is)
+        # (a prior interpolated from them, as the embedded one is); the direct solver, the
+        # reference, always solves
         r_p = np.zeros((H + 2, W + 2))
         info = dict(solver=f"none (anchors within {skip_below:g} of the global fit)", iterations=0,
                     levels=0, seconds=0.0)
