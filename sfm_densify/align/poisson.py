@@ -302,11 +302,10 @@ def poisson_system(
         f, cx_p, cy_p, d_p, b_p = (_arrays[k] for k in ("f", "cx_p", "cy_p", "d_p", "b_p"))
         for a in (cx_p, cy_p, d_p, b_p):
             a.fill(0)
-    if global_fit:
-        a, b, c = float(alpha), float(beta), 0.0
-    else:
-        a, b, c, floor = 1.0, 0.0, logscale, 0.0  # vm holds only pixels with relative_depth > 0
-    _assemble(vm, relative_depth, a, b, float(floor), c, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
+    # f = log(max(gain * D_r + shift, floor)) + offset; without the global fit floor is 0,
+    # as vm holds only pixels with D_r > 0
+    gain, shift, offset = (float(alpha), float(beta), 0.0) if global_fit else (1.0, 0.0, logscale)
+    _assemble(vm, relative_depth, gain, shift, float(floor), offset, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
     res = np.log(s_pts) - f[ys, xs]  # log residuals at the anchors
     oy, ox = _footprint(anchor_radius) if anchor_radius > 0 else (np.zeros(1, np.int64),) * 2
     _scatter_anchors(d_p, b_p, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
