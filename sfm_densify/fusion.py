@@ -31,6 +31,7 @@ import numba as nb
 
 from .config import FusionConfig
 from .errors import DensifyError
+from .mcubes import extract_block_mesh
 from .parallel import JobFailed, run_ordered, thread_plan
 
 logger = logging.getLogger(__name__)
@@ -513,7 +514,15 @@ class TSDFFusion:
         :func:`vertex_colours`)."""
         wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
         v, t = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-        if self.n_integrated:  # Open3D aborts on an empty grid
+        if self.n_integrated and self.device.get_type() == self.device.DeviceType.CPU:
+            # marching cubes in numba over the grid's own arrays: Open3D's vertices, 4-5x
+            # faster than its CPU kernel (see mcubes)
+            hashmap = self.grid.hashmap()
+            rows = hashmap.active_buf_indices().numpy().astype(np.int64)
+            v32, t = extract_block_mesh(hashmap.key_tensor().numpy()[rows], hashmap.value_tensor(0).numpy()[..., 0],
+                                        hashmap.value_tensor(1).numpy()[..., 0], self.params.voxel_size, wt, rows)
+            v = v32.astype(np.float64)
+        elif self.n_integrated:  # Open3D aborts on an empty grid
             try:
                 tm = self.grid.extract_triangle_mesh(weight_threshold=wt).cpu()
                 v = tm.vertex.positions.numpy().astype(np.float64)
