@@ -55,12 +55,8 @@ def _faces() -> list[list[int]]:
     return faces
 
 
-def _edge_index(c0: int, c1: int) -> int:
-    lo, hi = min(c0, c1), max(c0, c1)
-    for k, (a, b, _) in enumerate(_EDGES):
-        if a == lo and b == hi:
-            return k
-    raise ValueError((c0, c1))
+def _cross(u, v):
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
 
 
 @functools.lru_cache(maxsize=1)
@@ -78,21 +74,25 @@ def cube_table() -> tuple[np.ndarray, np.ndarray]:
     and outside corners alternating) gets the segments that cut off its inside corners.
     The segments close into loops, one polygon each, fanned into triangles.
     """
-    faces = _faces()
-    mid = np.array([(_CORNERS[a] + _CORNERS[b]) / 2.0 for a, b, _ in _EDGES])
+    # plain Python (the table is built once per process; numpy per element is slower)
+    edges = [tuple(int(x) for x in e) for e in _EDGES]
+    index = {(a, b): k for k, (a, b, _) in enumerate(edges)}
+    corners = [tuple(int(x) for x in c) for c in _CORNERS]
+    mid = [tuple((corners[a][i] + corners[b][i]) / 2.0 for i in range(3)) for a, b, _ in edges]
+    rings = [[(index[min(cyc[i], cyc[(i + 1) % 4]), max(cyc[i], cyc[(i + 1) % 4])], cyc[i], cyc[(i + 1) % 4])
+              for i in range(4)] for cyc in _faces()]
     per_pattern = []
     for code in range(256):
         inside = [(code >> c) & 1 == 1 for c in range(8)]
         links: dict[int, list[int]] = {}
-        for cyc in faces:
-            ring = [(_edge_index(cyc[i], cyc[(i + 1) % 4]), cyc[i], cyc[(i + 1) % 4]) for i in range(4)]
+        for ring in rings:
             cut = [e for e, a, b in ring if inside[a] != inside[b]]
             if len(cut) == 2:
                 pairs = [tuple(cut)]
             elif len(cut) == 4:
                 # cut off each inside corner: join the two face edges that meet at it
                 pairs = []
-                for i, c in enumerate(cyc):
+                for i, (_, c, _) in enumerate(ring):
                     if inside[c]:
                         pairs.append((ring[(i - 1) % 4][0], ring[i][0]))
             else:
@@ -114,13 +114,16 @@ def cube_table() -> tuple[np.ndarray, np.ndarray]:
                 prev, cur = cur, step
             left -= set(loop)
             # orientation: the loop's area vector should point from inside to outside
-            outward = np.zeros(3)
+            outward = [0.0, 0.0, 0.0]
             for e in loop:
-                a, b, axis = _EDGES[e]
+                a, _, axis = edges[e]
                 outward[axis] += 1.0 if inside[a] else -1.0
             fan = [(loop[0], loop[i], loop[i + 1]) for i in range(1, len(loop) - 1)]
-            area = sum(np.cross(mid[j] - mid[i], mid[k] - mid[i]) for i, j, k in fan)
-            if np.dot(area, outward) < 0:
+            area = [0.0, 0.0, 0.0]
+            for i, j, k in fan:
+                n = _cross([mid[j][d] - mid[i][d] for d in range(3)], [mid[k][d] - mid[i][d] for d in range(3)])
+                area = [area[d] + n[d] for d in range(3)]
+            if sum(area[d] * outward[d] for d in range(3)) < 0:
                 fan = [(i, k, j) for i, j, k in fan]
             tris.extend(fan)
         per_pattern.append(tris)
@@ -198,120 +201,118 @@ def _at(nbr, b, x, y, z, r):
     return nbr[b, c], x, y, z
 
 
-@nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _codes_and_masks(tsdf, weight, rows, around, thr, ntri, codes, masks, vertex_counts, tri_counts):
-    """Per block b, in one pass over a copy of its voxels with a one-voxel border:
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _block_codes_masks(b, tsdf, weight, rows, around, thr, ntri, codes, masks, vertex_counts, tri_counts):
+    """For block b, in one pass over a copy of its voxels with a one-voxel border:
     codes[b, z, y, x] = the sign pattern of the cube at voxel (x, y, z); masks[b, z, y, x]
     bit a (0-2) = the edge from the voxel along axis a carries a vertex (its ends differ in
     sign and one of the 4 cubes around it is meshed), bit 3 = the cube is meshed (every
     corner present and weighing > thr); the block's vertex and triangle counts."""
-    n, r = codes.shape[0], codes.shape[1]
+    r = codes.shape[1]
     p = r + 2
-    for b in nb.prange(n):
-        # state of voxel (x - 1, y - 1, z - 1) at S[z, y, x]: bit 0 weighs > thr, bit 1 inside
-        S = np.zeros((p, p, p), np.uint8)
-        for lz in range(p):
-            oz = 0 if lz == 0 else (1 if lz <= r else 2)
-            z = lz - 1 - (oz - 1) * r
-            for ly in range(p):
-                oy = 0 if ly == 0 else (1 if ly <= r else 2)
-                y = ly - 1 - (oy - 1) * r
-                for ox in range(3):
-                    bb = around[b, ox + 3 * oy + 9 * oz]
-                    if bb < 0:
-                        continue
-                    row = rows[bb]
-                    w = weight[row, z, y]
-                    t = tsdf[row, z, y]
-                    srow = S[lz, ly]
-                    if ox == 1:
-                        for x in range(r):
-                            srow[x + 1] = np.uint8(w[x] > thr) * (np.uint8(1) + np.uint8(2) * np.uint8(t[x] < 0))
-                    else:
-                        x = r - 1 if ox == 0 else 0
-                        lx = 0 if ox == 0 else r + 1
-                        srow[lx] = np.uint8(w[x] > thr) * (np.uint8(1) + np.uint8(2) * np.uint8(t[x] < 0))
-        # cube codes for origins (x - 1, y - 1, z - 1) at C[z, y, x], origins from -1 to r - 1
-        q = r + 1
-        C = np.empty((q, q, q), np.int16)
-        for z in range(q):
-            for y in range(q):
-                for x in range(q):
-                    s0 = S[z, y, x]
-                    s1 = S[z, y, x + 1]
-                    s2 = S[z, y + 1, x]
-                    s3 = S[z, y + 1, x + 1]
-                    s4 = S[z + 1, y, x]
-                    s5 = S[z + 1, y, x + 1]
-                    s6 = S[z + 1, y + 1, x]
-                    s7 = S[z + 1, y + 1, x + 1]
-                    if s0 & s1 & s2 & s3 & s4 & s5 & s6 & s7 & 1:
-                        C[z, y, x] = ((s0 >> 1) | (s1 & 2) | ((s2 & 2) << 1) | ((s3 & 2) << 2)
-                                      | ((s4 & 2) << 3) | ((s5 & 2) << 4) | ((s6 & 2) << 5) | ((s7 & 2) << 6))
-                    else:
-                        C[z, y, x] = -1
-        nv = 0
-        nt = 0
-        for z in range(r):
-            for y in range(r):
-                for x in range(r):
-                    code = C[z + 1, y + 1, x + 1]
-                    m = 0
-                    if code >= 0:
-                        nt += ntri[code]
-                        m = 8
-                    codes[b, z, y, x] = max(code, 0)
-                    s0 = S[z + 1, y + 1, x + 1]
-                    if s0 & 1:
-                        # edge along x: the cubes at origins (x, y - {0,1}, z - {0,1})
-                        if (S[z + 1, y + 1, x + 2] ^ s0) & 2 and (
-                                C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y, x + 1] >= 0
-                                or C[z, y + 1, x + 1] >= 0 or C[z, y, x + 1] >= 0):
-                            m |= 1
-                        if (S[z + 1, y + 2, x + 1] ^ s0) & 2 and (
-                                C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y + 1, x] >= 0
-                                or C[z, y + 1, x + 1] >= 0 or C[z, y + 1, x] >= 0):
-                            m |= 2
-                        if (S[z + 2, y + 1, x + 1] ^ s0) & 2 and (
-                                C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y + 1, x] >= 0
-                                or C[z + 1, y, x + 1] >= 0 or C[z + 1, y, x] >= 0):
-                            m |= 4
-                    masks[b, z, y, x] = m
-                    nv += (m & 1) + ((m >> 1) & 1) + ((m >> 2) & 1)
-        vertex_counts[b] = nv
-        tri_counts[b] = nt
+    # state of voxel (x - 1, y - 1, z - 1) at S[z, y, x]: bit 0 weighs > thr, bit 1 inside
+    S = np.zeros((p, p, p), np.uint8)
+    for lz in range(p):
+        oz = 0 if lz == 0 else (1 if lz <= r else 2)
+        z = lz - 1 - (oz - 1) * r
+        for ly in range(p):
+            oy = 0 if ly == 0 else (1 if ly <= r else 2)
+            y = ly - 1 - (oy - 1) * r
+            for ox in range(3):
+                bb = around[b, ox + 3 * oy + 9 * oz]
+                if bb < 0:
+                    continue
+                row = rows[bb]
+                w = weight[row, z, y]
+                t = tsdf[row, z, y]
+                srow = S[lz, ly]
+                if ox == 1:
+                    for x in range(r):
+                        srow[x + 1] = np.uint8(w[x] > thr) * (np.uint8(1) + np.uint8(2) * np.uint8(t[x] < 0))
+                else:
+                    x = r - 1 if ox == 0 else 0
+                    lx = 0 if ox == 0 else r + 1
+                    srow[lx] = np.uint8(w[x] > thr) * (np.uint8(1) + np.uint8(2) * np.uint8(t[x] < 0))
+    # cube codes for origins (x - 1, y - 1, z - 1) at C[z, y, x], origins from -1 to r - 1
+    q = r + 1
+    C = np.empty((q, q, q), np.int16)
+    for z in range(q):
+        for y in range(q):
+            for x in range(q):
+                s0 = S[z, y, x]
+                s1 = S[z, y, x + 1]
+                s2 = S[z, y + 1, x]
+                s3 = S[z, y + 1, x + 1]
+                s4 = S[z + 1, y, x]
+                s5 = S[z + 1, y, x + 1]
+                s6 = S[z + 1, y + 1, x]
+                s7 = S[z + 1, y + 1, x + 1]
+                if s0 & s1 & s2 & s3 & s4 & s5 & s6 & s7 & 1:
+                    C[z, y, x] = ((s0 >> 1) | (s1 & 2) | ((s2 & 2) << 1) | ((s3 & 2) << 2)
+                                  | ((s4 & 2) << 3) | ((s5 & 2) << 4) | ((s6 & 2) << 5) | ((s7 & 2) << 6))
+                else:
+                    C[z, y, x] = -1
+    nv = 0
+    nt = 0
+    for z in range(r):
+        for y in range(r):
+            for x in range(r):
+                code = C[z + 1, y + 1, x + 1]
+                m = 0
+                if code >= 0:
+                    nt += ntri[code]
+                    m = 8
+                codes[b, z, y, x] = max(code, 0)
+                s0 = S[z + 1, y + 1, x + 1]
+                if s0 & 1:
+                    # edge along x: the cubes at origins (x, y - {0,1}, z - {0,1})
+                    if (S[z + 1, y + 1, x + 2] ^ s0) & 2 and (
+                            C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y, x + 1] >= 0
+                            or C[z, y + 1, x + 1] >= 0 or C[z, y, x + 1] >= 0):
+                        m |= 1
+                    if (S[z + 1, y + 2, x + 1] ^ s0) & 2 and (
+                            C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y + 1, x] >= 0
+                            or C[z, y + 1, x + 1] >= 0 or C[z, y + 1, x] >= 0):
+                        m |= 2
+                    if (S[z + 2, y + 1, x + 1] ^ s0) & 2 and (
+                            C[z + 1, y + 1, x + 1] >= 0 or C[z + 1, y + 1, x] >= 0
+                            or C[z + 1, y, x + 1] >= 0 or C[z + 1, y, x] >= 0):
+                        m |= 4
+                masks[b, z, y, x] = m
+                nv += (m & 1) + ((m >> 1) & 1) + ((m >> 2) & 1)
+    vertex_counts[b] = nv
+    tri_counts[b] = nt
 
 
-@nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _vertices(tsdf, rows, keys, up, masks, offsets, voxel_size, row_start, out):
-    """Vertex positions (float32, Open3D's formula) in block, voxel (z, y, x) and axis
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _block_vertices(b, tsdf, rows, keys, up, masks, offsets, voxel_size, row_start, out):
+    """Block b's vertex positions (float32, Open3D's formula) in voxel (z, y, x) and axis
     order from offsets[b]; row_start[b, z, y] = index of the row's first vertex, relative
     to offsets[b]."""
-    n, r = masks.shape[0], masks.shape[1]
+    r = masks.shape[1]
     vs = np.float32(voxel_size)
-    for b in nb.prange(n):
-        k = offsets[b]
-        for z in range(r):
-            for y in range(r):
-                row_start[b, z, y] = k - offsets[b]
-                for x in range(r):
-                    m = masks[b, z, y, x] & 7
-                    if m == 0:
+    k = offsets[b]
+    for z in range(r):
+        for y in range(r):
+            row_start[b, z, y] = k - offsets[b]
+            for x in range(r):
+                m = masks[b, z, y, x] & 7
+                if m == 0:
+                    continue
+                t0 = tsdf[rows[b], z, y, x]
+                gx = np.float32(keys[b, 0] * r + x)
+                gy = np.float32(keys[b, 1] * r + y)
+                gz = np.float32(keys[b, 2] * r + z)
+                for a in range(3):
+                    if not (m >> a) & 1:
                         continue
-                    t0 = tsdf[rows[b], z, y, x]
-                    gx = np.float32(keys[b, 0] * r + x)
-                    gy = np.float32(keys[b, 1] * r + y)
-                    gz = np.float32(keys[b, 2] * r + z)
-                    for a in range(3):
-                        if not (m >> a) & 1:
-                            continue
-                        bb, xx, yy, zz = _at(up, b, x + (a == 0), y + (a == 1), z + (a == 2), r)
-                        t1 = tsdf[rows[bb], zz, yy, xx]
-                        ratio = -t0 / (t1 - t0)
-                        out[k, 0] = vs * (gx + ratio) if a == 0 else vs * gx
-                        out[k, 1] = vs * (gy + ratio) if a == 1 else vs * gy
-                        out[k, 2] = vs * (gz + ratio) if a == 2 else vs * gz
-                        k += 1
+                    bb, xx, yy, zz = _at(up, b, x + (a == 0), y + (a == 1), z + (a == 2), r)
+                    t1 = tsdf[rows[bb], zz, yy, xx]
+                    ratio = -t0 / (t1 - t0)
+                    out[k, 0] = vs * (gx + ratio) if a == 0 else vs * gx
+                    out[k, 1] = vs * (gy + ratio) if a == 1 else vs * gy
+                    out[k, 2] = vs * (gz + ratio) if a == 2 else vs * gz
+                    k += 1
 
 
 @nb.njit(inline="always")
@@ -319,34 +320,59 @@ def _popcount3(m):
     return (m & 1) + ((m >> 1) & 1) + ((m >> 2) & 1)
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table, ntri, edges, out):
+    """The triangles of block b's meshed cubes into ``out`` from row tri_offsets[b]; a
+    vertex is found from its owner voxel's row start and the masks before it."""
+    r = codes.shape[1]
+    f = tri_offsets[b]
+    for z in range(r):
+        for y in range(r):
+            for x in range(r):
+                if not masks[b, z, y, x] & 8:
+                    continue
+                code = codes[b, z, y, x]
+                for t in range(ntri[code]):
+                    for j in range(3):
+                        e = table[code, t, j]
+                        a = edges[e, 3]
+                        bb, xx, yy, zz = _at(up, b, x + edges[e, 0], y + edges[e, 1], z + edges[e, 2], r)
+                        idx = offsets[bb] + row_start[bb, zz, yy]
+                        for xs in range(xx):
+                            idx += _popcount3(masks[bb, zz, yy, xs])
+                        m = masks[bb, zz, yy, xx]
+                        if a >= 1:
+                            idx += m & 1
+                        if a == 2:
+                            idx += (m >> 1) & 1
+                        out[f, j] = idx
+                    f += 1
+
+
 @nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _triangles(codes, masks, up, offsets, row_start, tri_offsets, table, ntri, edges, out):
-    """The triangles of every meshed cube into ``out``, block b from row tri_offsets[b];
-    a vertex is found from its owner voxel's row start and the masks before it."""
-    n, r = codes.shape[0], codes.shape[1]
+def _extract(tsdf, weight, rows, keys, up, around, thr, voxel_size, table, ntri, edges):
+    """All passes in one compiled function (each cached parallel function costs about
+    0.1 s to load in a fresh process)."""
+    n, r = keys.shape[0], tsdf.shape[1]
+    codes = np.empty((n, r, r, r), np.uint8)
+    masks = np.empty((n, r, r, r), np.uint8)
+    counts = np.empty(n, np.int64)
+    tri_counts = np.empty(n, np.int64)
     for b in nb.prange(n):
-        f = tri_offsets[b]
-        for z in range(r):
-            for y in range(r):
-                for x in range(r):
-                    if not masks[b, z, y, x] & 8:
-                        continue
-                    code = codes[b, z, y, x]
-                    for t in range(ntri[code]):
-                        for j in range(3):
-                            e = table[code, t, j]
-                            a = edges[e, 3]
-                            bb, xx, yy, zz = _at(up, b, x + edges[e, 0], y + edges[e, 1], z + edges[e, 2], r)
-                            idx = offsets[bb] + row_start[bb, zz, yy]
-                            for xs in range(xx):
-                                idx += _popcount3(masks[bb, zz, yy, xs])
-                            m = masks[bb, zz, yy, xx]
-                            if a >= 1:
-                                idx += m & 1
-                            if a == 2:
-                                idx += (m >> 1) & 1
-                            out[f, j] = idx
-                        f += 1
+        _block_codes_masks(b, tsdf, weight, rows, around, thr, ntri, codes, masks, counts, tri_counts)
+    offsets = np.zeros(n + 1, np.int64)
+    tri_offsets = np.zeros(n + 1, np.int64)
+    for b in range(n):
+        offsets[b + 1] = offsets[b] + counts[b]
+        tri_offsets[b + 1] = tri_offsets[b] + tri_counts[b]
+    row_start = np.empty((n, r, r), np.int32)
+    vertices = np.empty((offsets[n], 3), np.float32)
+    for b in nb.prange(n):
+        _block_vertices(b, tsdf, rows, keys, up, masks, offsets, voxel_size, row_start, vertices)
+    triangles = np.empty((tri_offsets[n], 3), np.int64)
+    for b in nb.prange(n):
+        _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table, ntri, edges, triangles)
+    return vertices, triangles
 
 
 def extract_block_mesh(keys: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, voxel_size: float,
@@ -386,17 +412,6 @@ def extract_block_mesh(keys: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, v
     keys, rows = np.ascontiguousarray(keys[order]), np.ascontiguousarray(rows[order])
     up, around = block_neighbours(keys)
     table, ntri = cube_table()
-    codes = np.empty((n, r, r, r), np.uint8)
-    masks = np.empty((n, r, r, r), np.uint8)
-    counts = np.empty(n, np.int64)
-    tri_counts = np.empty(n, np.int64)
-    _codes_and_masks(tsdf, weight, rows, around, np.float32(weight_threshold), ntri, codes, masks, counts,
-                     tri_counts)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    row_start = np.empty((n, r, r), np.int32)
-    vertices = np.empty((int(offsets[-1]), 3), np.float32)
-    _vertices(tsdf, rows, keys, up, masks, offsets, float(voxel_size), row_start, vertices)
-    tri_offsets = np.concatenate([[0], np.cumsum(tri_counts)])
-    triangles = np.empty((int(tri_offsets[-1]), 3), np.int64)
-    _triangles(codes, masks, up, offsets, row_start, tri_offsets, table, ntri, cube_edges(), triangles)
+    vertices, triangles = _extract(tsdf, weight, rows, keys, up, around, np.float32(weight_threshold),
+                                   float(voxel_size), table, ntri, cube_edges())
     return vertices, triangles
