@@ -8,8 +8,10 @@ where ground truth exists]; below, the fused cloud rendered from two of the SfM 
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
+import numba as nb
 import numpy as np
 
 
@@ -45,37 +47,51 @@ def error_colormap(rel_error: np.ndarray, vmax: float = 0.1) -> np.ndarray:
     return rgb
 
 
+@nb.njit(cache=True, nogil=True)
+def _splat(points, col, K, P, radius, zbuf, img):
+    h, w = zbuf.shape
+    for n in range(points.shape[0]):
+        x = P[0, 0] * points[n, 0] + P[0, 1] * points[n, 1] + P[0, 2] * points[n, 2] + P[0, 3]
+        y = P[1, 0] * points[n, 0] + P[1, 1] * points[n, 1] + P[1, 2] * points[n, 2] + P[1, 3]
+        z = P[2, 0] * points[n, 0] + P[2, 1] * points[n, 1] + P[2, 2] * points[n, 2] + P[2, 3]
+        if not z > 1e-9:
+            continue
+        u = math.floor(K[0, 0] * x / z + K[0, 2])
+        v = math.floor(K[1, 1] * y / z + K[1, 2])
+        if u < -radius or u >= w + radius or v < -radius or v >= h + radius:
+            continue
+        for vv in range(max(v - radius, 0), min(v + radius + 1, h)):
+            for uu in range(max(u - radius, 0), min(u + radius + 1, w)):
+                if z < zbuf[vv, uu]:
+                    zbuf[vv, uu] = z
+                    img[vv, uu, 0] = col[n, 0]
+                    img[vv, uu, 1] = col[n, 1]
+                    img[vv, uu, 2] = col[n, 2]
+
+
 def render_points(points: np.ndarray, colors: Optional[np.ndarray], K: np.ndarray, cam_from_world: np.ndarray,
                   height: int, width: int, radius: int = 1) -> np.ndarray:
     """Z-buffered splats of (N, 3) world points seen by a pinhole camera; (H, W, 3) uint8.
 
     ``colors`` (N, 3) in [0, 1] (None: shaded by depth). Each point covers a
-    (2 radius + 1)^2 square; the nearest point wins each pixel. White background.
+    (2 radius + 1)^2 square; the nearest point wins each pixel (of equally near ones, the
+    first). White background.
     """
     img = np.full((height, width, 3), 255, np.uint8)
     if len(points) == 0:
         return img
-    Xc = points @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-    z = Xc[:, 2]
-    front = z > 1e-9
-    u = np.floor(K[0, 0] * Xc[front, 0] / z[front] + K[0, 2]).astype(np.int64)
-    v = np.floor(K[1, 1] * Xc[front, 1] / z[front] + K[1, 2]).astype(np.int64)
-    zf = z[front]
-    if colors is not None and len(colors) == len(points):
-        col = np.clip(np.round(np.asarray(colors)[front] * 255), 0, 255).astype(np.uint8)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    P = np.ascontiguousarray(cam_from_world, dtype=np.float64)
+    if colors is not None and len(colors) == len(pts):
+        col = np.clip(np.round(np.asarray(colors) * 255), 0, 255).astype(np.uint8)
     else:
-        col = depth_colormap(zf[None, :])[0]
-    zbuf = np.full((height, width), np.inf)
-    order = np.argsort(-zf, kind="stable")  # far first, near overwrite
-    for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            uu, vv = u[order] + dx, v[order] + dy
-            inside = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-            uu, vv, zz, cc = uu[inside], vv[inside], zf[order][inside], col[order][inside]
-            nearer = zz < zbuf[vv, uu]
-            # within one pass the later (nearer) write wins for repeated pixels
-            zbuf[vv[nearer], uu[nearer]] = zz[nearer]
-            img[vv[nearer], uu[nearer]] = cc[nearer]
+        z = pts @ P[2, :3] + P[2, 3]
+        front = z > 1e-9
+        col = np.zeros((len(pts), 3), np.uint8)
+        if front.any():
+            col[front] = depth_colormap(z[front][None, :])[0]
+    _splat(pts, np.ascontiguousarray(col), np.asarray(K, dtype=np.float64), P, int(radius),
+           np.full((height, width), np.inf), img)
     return img
 
 
