@@ -399,6 +399,15 @@ def _device(device: str):
     return o3c.Device("CUDA:0" if device == "cuda" else "CPU:0")
 
 
+def _finite_depth(depth: np.ndarray) -> np.ndarray:
+    """``depth`` as contiguous float32 with NaN and +inf set to 0 (no value); an array that
+    already is one is returned as it is (a tile's views are integrated many times)."""
+    d = np.asarray(depth)
+    if d.dtype == np.float32 and d.flags.c_contiguous and np.isfinite(d).all():
+        return d
+    return np.ascontiguousarray(np.nan_to_num(d, nan=0.0, posinf=0.0), dtype=np.float32)
+
+
 class TSDFFusion:
     """Accumulates depth maps into a TSDF; extracts a point cloud and a mesh.
 
@@ -463,7 +472,7 @@ class TSDFFusion:
     def block_coordinates(self, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
         """(N, 3) int32 coordinates of the TSDF blocks a depth map touches (within the
         truncation band); empty when it touches none. Nothing is allocated."""
-        depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
+        depth = _finite_depth(depth)
         if not np.any((depth > 0) & (depth < self.params.depth_max)):
             return np.zeros((0, 3), np.int32)
         d_img, intr, extr = self._frame(depth, K, cam_from_world)
@@ -492,7 +501,7 @@ class TSDFFusion:
         """
         import open3d.core as o3c
 
-        depth = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0, posinf=0.0), dtype=np.float32)
+        depth = _finite_depth(depth)
         if blocks is None:
             blocks = self.block_coordinates(depth, K, cam_from_world)
             if not len(blocks):
