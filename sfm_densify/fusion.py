@@ -1075,28 +1075,75 @@ class TilePart:
     boundary: np.ndarray
 
 
+@nb.njit(cache=True, nogil=True)
+def _tile_cut(v, t, lo, hi, voxel, with_faces):
+    """:func:`tile_part`'s arrays: the owned vertices' new indices (-1: not owned), the
+    kept triangles with owned corners renumbered and foreign ones as -(slot + 1), the
+    foreign vertices in increasing index order, and the boundary flags of the owned."""
+    nv = v.shape[0]
+    index = np.full(nv, -1, np.int64)
+    n_own = 0
+    for n in range(nv):
+        if (v[n, 0] >= lo[0] and v[n, 0] < hi[0] and v[n, 1] >= lo[1] and v[n, 1] < hi[1]
+                and v[n, 2] >= lo[2] and v[n, 2] < hi[2]):
+            index[n] = n_own
+            n_own += 1
+    boundary = np.zeros(n_own, np.bool_)
+    for n in range(nv):
+        k = index[n]
+        if k >= 0:
+            for d in range(3):
+                if v[n, d] - lo[d] < voxel or hi[d] - v[n, d] <= voxel:
+                    boundary[k] = True
+    keep = np.zeros(t.shape[0], np.bool_)
+    foreign = np.zeros(nv, np.bool_)
+    n_keep = 0
+    if with_faces:
+        for f in range(t.shape[0]):
+            inside = True
+            for d in range(3):
+                c = (v[t[f, 0], d] + v[t[f, 1], d] + v[t[f, 2], d]) / 3.0
+                if not (c >= lo[d] and c < hi[d]):
+                    inside = False
+            if inside:
+                keep[f] = True
+                n_keep += 1
+                for j in range(3):
+                    if index[t[f, j]] < 0:
+                        foreign[t[f, j]] = True
+    slot = np.full(nv, -1, np.int64)
+    n_foreign = 0
+    for n in range(nv):
+        if foreign[n]:
+            slot[n] = n_foreign
+            n_foreign += 1
+    faces = np.empty((n_keep, 3), np.int64)
+    k = 0
+    for f in range(t.shape[0]):
+        if keep[f]:
+            for j in range(3):
+                q = t[f, j]
+                faces[k, j] = index[q] if index[q] >= 0 else -(slot[q] + 1)
+            k += 1
+    foreign_rows = np.empty(n_foreign, np.int64)
+    for n in range(nv):
+        if foreign[n]:
+            foreign_rows[slot[n]] = n
+    return index, faces, foreign_rows, boundary
+
+
 def tile_part(mesh: MeshArrays, lo: np.ndarray, hi: np.ndarray, voxel: float, with_faces: bool = True) -> TilePart:
-    """Cut a tile's mesh to its core ``[lo, hi)`` (fusion frame)."""
+    """Cut a tile's mesh to its core ``[lo, hi)`` (fusion frame): the vertices inside it,
+    and the triangles whose centroid is inside it."""
     v, c, t = mesh.vertices, mesh.colors, mesh.triangles
     n = mesh.normals if mesh.normals is not None else np.zeros_like(v)
-    own = np.all((v >= lo) & (v < hi), axis=1)
-    index = np.full(len(v), -1, np.int64)
-    index[own] = np.arange(int(own.sum()))
-    faces, foreign = np.zeros((0, 3), np.int64), np.zeros((0, 3))
-    if with_faces and len(t):
-        centroid = (v[t[:, 0]] + v[t[:, 1]] + v[t[:, 2]]) / 3.0
-        keep = np.all((centroid >= lo) & (centroid < hi), axis=1)
-        t = t[keep]
-        faces = index[t]
-        outside = np.unique(t[faces < 0])
-        slot = np.full(len(v), -1, np.int64)
-        slot[outside] = np.arange(len(outside))
-        faces = np.where(faces >= 0, faces, -(slot[t] + 1))
-        foreign = v[outside]
-    vo = v[own]
-    boundary = np.any((vo - lo < voxel) | (hi - vo <= voxel), axis=1)
-    return TilePart(vertices=vo, normals=n[own], colors=c[own] if c is not None else None, faces=faces,
-                    foreign=foreign, boundary=boundary)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    index, faces, foreign_rows, boundary = _tile_cut(
+        v, np.ascontiguousarray(t, dtype=np.int64).reshape(-1, 3), np.asarray(lo, np.float64).reshape(3),
+        np.asarray(hi, np.float64).reshape(3), float(voxel), bool(with_faces and len(t)))
+    own = index >= 0
+    return TilePart(vertices=v[own], normals=n[own], colors=c[own] if c is not None else None, faces=faces,
+                    foreign=v[foreign_rows], boundary=boundary)
 
 
 _XYZ = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
