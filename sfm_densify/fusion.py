@@ -127,6 +127,50 @@ def fusion_params_from_depths(
                                     weight_threshold=weight_threshold)
 
 
+@nb.njit(cache=True, nogil=True)
+def _position_keys(v, lo, scale):
+    """(V,) int64: the position quantised to ``scale`` per unit from ``lo``, clipped to
+    21 bits per axis, x then y then z."""
+    top = (1 << 21) - 1
+    key = np.empty(v.shape[0], np.int64)
+    for n in range(v.shape[0]):
+        qx = min(np.int64((v[n, 0] - lo[0]) * scale), top)
+        qy = min(np.int64((v[n, 1] - lo[1]) * scale), top)
+        qz = min(np.int64((v[n, 2] - lo[2]) * scale), top)
+        key[n] = (qx << 42) | (qy << 21) | qz
+    return key
+
+
+@nb.njit(cache=True, nogil=True)
+def _merge_sorted(v, c, order):
+    """Vertices and colours in ``order`` with equal neighbours merged: (merged v, merged
+    c, rank: each input vertex's index in the merged arrays)."""
+    n = order.shape[0]
+    rank = np.empty(n, np.int64)
+    vo = np.empty((n, 3), v.dtype)
+    co = np.empty((n, c.shape[1]), c.dtype)
+    m = -1
+    for i in range(n):
+        o = order[i]
+        same = i > 0
+        if same:
+            p = order[i - 1]
+            for d in range(3):
+                if v[o, d] != v[p, d]:
+                    same = False
+            for d in range(c.shape[1]):
+                if c[o, d] != c[p, d]:
+                    same = False
+        if not same:
+            m += 1
+            for d in range(3):
+                vo[m, d] = v[o, d]
+            for d in range(c.shape[1]):
+                co[m, d] = c[o, d]
+        rank[o] = m
+    return vo[:m + 1], co[:m + 1], rank
+
+
 def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(V,) a fixed order of the vertices that depends only on their values: by one int64
     key per vertex (the position quantised to 2^-21 of the bounding box's longest side,
@@ -135,11 +179,11 @@ def _position_colour_order(v: np.ndarray, c: np.ndarray) -> np.ndarray:
     a lexsort of three float columns (2.8 M vertices: 1.1 s instead of 11 s)."""
     if not len(v):
         return np.zeros(0, np.int64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
     lo = v.min(axis=0)
     extent = float((v.max(axis=0) - lo).max())
     scale = (1 << 21) / extent if extent > 0 else 0.0
-    q = np.minimum(((v - lo) * scale).astype(np.int64), (1 << 21) - 1)
-    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    key = _position_keys(v, lo, scale)
     order = np.argsort(key)
     ks = key[order]
     tie = ks[1:] == ks[:-1]
@@ -287,16 +331,11 @@ def canonical_arrays(v: np.ndarray, c: Optional[np.ndarray], t: np.ndarray):
     two equal vertices would be ordered by Open3D's own order, which varies with its
     threads, so they are merged.
     """
-    cc = c if c is not None else np.zeros((len(v), 0))
+    v = np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3)
+    cc = np.ascontiguousarray(c, dtype=np.float64) if c is not None else np.zeros((len(v), 0))
     order = _position_colour_order(v, cc)
-    vs, cs = v[order], cc[order]
-    first = np.ones(len(v), bool)
-    if len(v):
-        first[1:] = np.any(vs[1:] != vs[:-1], axis=1) | np.any(cs[1:] != cs[:-1], axis=1)
-    rank = np.empty(len(v), dtype=np.int64)
-    rank[order] = np.cumsum(first) - 1
-    v_out = vs[first]
-    c_out = cs[first] if c is not None else None
+    v_out, c_out, rank = _merge_sorted(v, cc, order)
+    c_out = c_out if c is not None else None
     if not len(t):
         return v_out, c_out, np.zeros((0, 3), np.int64)
     t = _renumber_triangles(rank, np.ascontiguousarray(t, dtype=np.int64))
