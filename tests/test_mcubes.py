@@ -1,6 +1,7 @@
 """Marching cubes over TSDF blocks (sfm_densify.mcubes) against known surfaces and Open3D."""
 
 import numpy as np
+import pytest
 
 from sfm_densify.mcubes import cube_edges, cube_table, extract_block_mesh
 
@@ -84,7 +85,8 @@ def test_missing_block_or_low_weight_leaves_a_hole_not_a_wrong_surface():
     assert np.all(_edge_uses(t) <= 2)
 
 
-def test_vertices_equal_open3d_marching_cubes_bit_for_bit():
+@pytest.mark.parametrize("block_resolution", [8, 16])
+def test_vertices_equal_open3d_marching_cubes_bit_for_bit(block_resolution):
     from sfm_densify.fusion import FusionParams, TSDFFusion
 
     # a real grid: two views of a slanted plane with a box in front, integrated by Open3D
@@ -92,7 +94,8 @@ def test_vertices_equal_open3d_marching_cubes_bit_for_bit():
     u, v = np.meshgrid(np.arange(160) + 0.5, np.arange(120) + 0.5)
     depth = (2.0 + 0.004 * u + 0.002 * v).astype(np.float32)
     depth[40:80, 50:100] = 1.4
-    fusion = TSDFFusion(FusionParams(voxel_size=0.01, depth_max=5.0), device="cpu", block_count=4000)
+    params = FusionParams(voxel_size=0.01, depth_max=5.0, block_resolution=block_resolution)
+    fusion = TSDFFusion(params, device="cpu", block_count=4000 * (16 // block_resolution) ** 3)
     for shift in (0.0, 0.05, -0.05):
         T = np.hstack([np.eye(3), [[shift], [0.0], [0.0]]])
         fusion.integrate(depth, K, T)
