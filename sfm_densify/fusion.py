@@ -970,8 +970,11 @@ class FusionOutcome:
     pruned_blocks: int = 0
 
 
-#: the capacity of a grid, over the blocks it will hold: Open3D's hash map slows down
-#: several-fold when it runs full (measured: 90 ms per view at 1.0, 21 ms at 1.5)
+#: the capacity of a grid, over the blocks it will hold, where the largest integration is
+#: not known: Open3D's hash map slows down several-fold when it runs full (measured: 90 ms
+#: per view at 1.0, 21 ms at 1.5). It grows (rehashes) when the blocks it holds plus those
+#: one integration names exceed its capacity, so where that largest call is known the
+#: capacity is the blocks plus that call (weak_room: 28,566 blocks instead of 37,226)
 BLOCK_SLACK = 1.5
 #: tiles overlap by this many blocks, so that marching cubes at a tile's core border sees
 #: the same voxels as in one grid
@@ -1275,13 +1278,15 @@ class TileTask:
     limited to the tile, and what to return: ``mode`` "mesh" (one grid:
     the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces),
     and the block count of the largest tile (``grid_blocks``), the size of the grid that a
-    process keeps for its tiles."""
+    process keeps for its tiles, and the most blocks one integration of the run names
+    (``call_blocks``, 0: not known), the grid's headroom."""
 
     tile: np.ndarray
     tile_blocks: int
     views: list
     mode: str
     grid_blocks: int = 0  # the largest tile's block count: a reused grid is made that large
+    call_blocks: int = 0
 
 
 class _TileContext:
@@ -1293,15 +1298,19 @@ class _TileContext:
         self.params, self.device, self.scratch, self.keep_grid = params, device, scratch, keep_grid
         self.grid: Optional[TSDFFusion] = None
 
-    def empty_grid(self, n_blocks: int, grid_blocks: int = 0) -> TSDFFusion:
-        """An empty grid for ``n_blocks`` blocks; a new one is made for the largest tile
-        (``grid_blocks``), so that every later tile fits it."""
-        need = int(BLOCK_SLACK * n_blocks) + 64
+    def empty_grid(self, n_blocks: int, grid_blocks: int = 0, call_blocks: int = 0) -> TSDFFusion:
+        """An empty grid for ``n_blocks`` blocks, integrated by calls of at most
+        ``call_blocks`` blocks each (0: not known, :data:`BLOCK_SLACK` then sets the
+        headroom); a new one is made for the largest tile (``grid_blocks``), so that every
+        later tile fits it."""
+        def capacity(n: int) -> int:
+            return (n + call_blocks if call_blocks > 0 else int(BLOCK_SLACK * n)) + 64
+
+        need = capacity(n_blocks)
         if self.grid is not None and self.grid.capacity >= need and self.grid.clear():
             return self.grid
         self.grid = None  # free the old grid before the new one is allocated
-        self.grid = TSDFFusion(self.params, device=self.device,
-                               block_count=max(need, int(BLOCK_SLACK * grid_blocks) + 64))
+        self.grid = TSDFFusion(self.params, device=self.device, block_count=max(need, capacity(grid_blocks)))
         return self.grid
 
 
@@ -1370,7 +1379,7 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     t0 = time.perf_counter()
     view_keys = _view_block_keys(task)
     keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
-    tsdf = ctx.empty_grid(len(keys), task.grid_blocks)
+    tsdf = ctx.empty_grid(len(keys), task.grid_blocks, task.call_blocks)
     for i, K, T, blocks, twice_blocks in task.views:
         for suffix, b in (("", blocks), (".twice", twice_blocks)):
             if b is not None and len(b):
@@ -1511,6 +1520,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
             members[(0, 0, 0)] = list(range(len(views)))
         logger.info("fusion: %d blocks in %d tile(s); %d blocks touched by at most %g integrations (no surface "
                     "can come from them) skipped", len(all_keys), len(tiles), n_pruned, params.weight_threshold)
+        call_blocks = max((len(b) for pair in view_blocks for b in pair if b is not None), default=0)
         t_integrate, t_extract, parts, n_points = 0.0, 0.0, [], 0
         mode = "mesh" if not tiled else "part" if (tile_sink is None or with_faces) else "points"
 
@@ -1525,7 +1535,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                         kept.append(blocks)
                     entries.append((i, views[i].K, views[i].cam_from_world, kept[0], kept[1]))
                 yield True, TileTask(tile=tile, tile_blocks=tile_blocks, views=entries, mode=mode,
-                                     grid_blocks=grid_blocks)
+                                     grid_blocks=grid_blocks, call_blocks=call_blocks)
 
         # starting a worker costs about 2 s (imports, numba caches): worth it for many tiles only
         n_workers, threads = (thread_plan(workers, len(tiles), auto_min_jobs=AUTO_MIN_TILES) if tiled
