@@ -563,8 +563,8 @@ class TSDFFusion:
         wt = self.params.weight_threshold if weight_threshold is None else weight_threshold
         v, t = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
         if self.n_integrated and self.device.get_type() == self.device.DeviceType.CPU:
-            # marching cubes in numba over the grid's own arrays: Open3D's vertices, 4-5x
-            # faster than its CPU kernel (see mcubes)
+            # marching cubes in numba over the grid's own arrays: Open3D's vertices, 5-7x
+            # faster than its CPU kernel (bench/bench_mcubes.py)
             hashmap = self.grid.hashmap()
             rows = hashmap.active_buf_indices().numpy().astype(np.int64)
             v32, t = extract_block_mesh(hashmap.key_tensor().numpy()[rows], hashmap.value_tensor(0).numpy()[..., 0],

@@ -147,23 +147,17 @@ def cube_edges() -> np.ndarray:
 _OFFSETS27 = np.array([[dx, dy, dz] for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int64)
 
 
-def block_neighbours(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of each block's neighbours.
+def block_neighbours(keys: np.ndarray) -> np.ndarray:
+    """(N, 27) int64: the row of the block at ``key + offset`` for the offsets of
+    :data:`_OFFSETS27`, -1 where there is none (column 13 is the block itself).
 
     Parameters
     ----------
     keys : (N, 3) int block coordinates, no duplicates.
-
-    Returns
-    -------
-    up : (N, 8) int64, the row of the block at ``key + (c & 1, (c >> 1) & 1, c >> 2)`` in
-        column c, -1 where there is none (column 0 is the block itself).
-    around : (N, 27) int64, the row of the block at ``key + offset`` for the offsets of
-        :data:`_OFFSETS27`, -1 where there is none.
     """
     k = np.asarray(keys, np.int64).reshape(-1, 3)
     if not len(k):
-        return np.zeros((0, 8), np.int64), np.zeros((0, 27), np.int64)
+        return np.zeros((0, 27), np.int64)
     lo = k.min(axis=0) - 1
     span = k.max(axis=0) + 2 - lo
 
@@ -180,25 +174,24 @@ def block_neighbours(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         at = np.minimum(np.searchsorted(sorted_keys, p), len(k) - 1)
         hit = sorted_keys[at] == p
         around[hit, col] = order[at[hit]]
-    up_cols = [(dx + 1) + 3 * (dy + 1) + 9 * (dz + 1) for dx, dy, dz in _CORNERS]
-    return np.ascontiguousarray(around[:, up_cols]), around
+    return around
 
 
 @nb.njit(inline="always")
-def _at(nbr, b, x, y, z, r):
+def _at(around, b, x, y, z, r):
     """(block row, x, y, z) of voxel (x, y, z) of block row b where each coordinate may
     reach r (the next block up); block row -1 where that block is absent."""
-    c = 0
+    c = 13  # the column of offset (0, 0, 0) in _OFFSETS27
     if x >= r:
         x -= r
-        c |= 1
+        c += 1
     if y >= r:
         y -= r
-        c |= 2
+        c += 3
     if z >= r:
         z -= r
-        c |= 4
-    return nbr[b, c], x, y, z
+        c += 9
+    return around[b, c], x, y, z
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -285,7 +278,7 @@ def _block_codes_masks(b, tsdf, weight, rows, around, thr, ntri, codes, masks, v
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def _block_vertices(b, tsdf, rows, keys, up, masks, offsets, voxel_size, row_start, out):
+def _block_vertices(b, tsdf, rows, keys, around, masks, offsets, voxel_size, row_start, out):
     """Block b's vertex positions (float32, Open3D's formula) in voxel (z, y, x) and axis
     order from offsets[b]; row_start[b, z, y] = index of the row's first vertex, relative
     to offsets[b]."""
@@ -306,7 +299,7 @@ def _block_vertices(b, tsdf, rows, keys, up, masks, offsets, voxel_size, row_sta
                 for a in range(3):
                     if not (m >> a) & 1:
                         continue
-                    bb, xx, yy, zz = _at(up, b, x + (a == 0), y + (a == 1), z + (a == 2), r)
+                    bb, xx, yy, zz = _at(around, b, x + (a == 0), y + (a == 1), z + (a == 2), r)
                     t1 = tsdf[rows[bb], zz, yy, xx]
                     ratio = -t0 / (t1 - t0)
                     out[k, 0] = vs * (gx + ratio) if a == 0 else vs * gx
@@ -321,7 +314,7 @@ def _popcount3(m):
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table, ntri, edges, out):
+def _block_triangles(b, codes, masks, around, offsets, row_start, tri_offsets, table, ntri, edges, out):
     """The triangles of block b's meshed cubes into ``out`` from row tri_offsets[b]; a
     vertex is found from its owner voxel's row start and the masks before it."""
     r = codes.shape[1]
@@ -336,7 +329,7 @@ def _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table
                     for j in range(3):
                         e = table[code, t, j]
                         a = edges[e, 3]
-                        bb, xx, yy, zz = _at(up, b, x + edges[e, 0], y + edges[e, 1], z + edges[e, 2], r)
+                        bb, xx, yy, zz = _at(around, b, x + edges[e, 0], y + edges[e, 1], z + edges[e, 2], r)
                         idx = offsets[bb] + row_start[bb, zz, yy]
                         for xs in range(xx):
                             idx += _popcount3(masks[bb, zz, yy, xs])
@@ -350,7 +343,7 @@ def _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table
 
 
 @nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _extract(tsdf, weight, rows, keys, up, around, thr, voxel_size, table, ntri, edges):
+def _extract(tsdf, weight, rows, keys, around, thr, voxel_size, table, ntri, edges):
     """All passes in one compiled function (each cached parallel function costs about
     0.1 s to load in a fresh process)."""
     n, r = keys.shape[0], tsdf.shape[1]
@@ -368,10 +361,10 @@ def _extract(tsdf, weight, rows, keys, up, around, thr, voxel_size, table, ntri,
     row_start = np.empty((n, r, r), np.int32)
     vertices = np.empty((offsets[n], 3), np.float32)
     for b in nb.prange(n):
-        _block_vertices(b, tsdf, rows, keys, up, masks, offsets, voxel_size, row_start, vertices)
+        _block_vertices(b, tsdf, rows, keys, around, masks, offsets, voxel_size, row_start, vertices)
     triangles = np.empty((tri_offsets[n], 3), np.int64)
     for b in nb.prange(n):
-        _block_triangles(b, codes, masks, up, offsets, row_start, tri_offsets, table, ntri, edges, triangles)
+        _block_triangles(b, codes, masks, around, offsets, row_start, tri_offsets, table, ntri, edges, triangles)
     return vertices, triangles
 
 
@@ -410,8 +403,8 @@ def extract_block_mesh(keys: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, v
         raise ValueError(f"tsdf {tsdf.shape} and weight {weight.shape} must both be (M, R, R, R)")
     order = np.lexsort(keys.T[::-1])
     keys, rows = np.ascontiguousarray(keys[order]), np.ascontiguousarray(rows[order])
-    up, around = block_neighbours(keys)
+    around = block_neighbours(keys)
     table, ntri = cube_table()
-    vertices, triangles = _extract(tsdf, weight, rows, keys, up, around, np.float32(weight_threshold),
+    vertices, triangles = _extract(tsdf, weight, rows, keys, around, np.float32(weight_threshold),
                                    float(voxel_size), table, ntri, cube_edges())
     return vertices, triangles
