@@ -17,13 +17,16 @@ Prints three tables:
    arrays were made and freed, as in the pipeline), its iterations, the worst |log
    depth| difference to the direct solve; the same at the previous default rtol 1e-5, and
    the same solve allocating fresh arrays on every call (as before the per-thread
-   buffers), in the same run.
+   buffers), in the same run. With ``--baseline PATH`` (a ``git worktree`` of an earlier
+   commit) the same timing of that code's ``poisson_align`` runs in a subprocess just
+   before and just after this table (the mean of the two is its figure, which cancels a
+   linear drift of the machine's speed), and the ratio is printed.
 
 The view is ``ldcm_sample_1`` of ../shared/data/rgbd when present (ground truth +
 image), otherwise a synthetic scene; the prior is the ground truth bent by a smooth
 multiplicative field and blurred (so the correction is far from constant).
 
-Usage: python bench/bench_align_speed.py [--quick] [--data PATH]
+Usage: python bench/bench_align_speed.py [--quick] [--data PATH] [--baseline WORKTREE]
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -273,11 +277,40 @@ def _timed_between_other_work(fn, repeat: int) -> float:
     return float(np.median(ts))
 
 
-def real_prior_table(data: Path, repeat: int) -> None:
+_BASELINE_CODE = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import sfm_densify.align as A  # the baseline's package, before this bench puts ROOT first
+sys.path.insert(0, sys.argv[2])
+import bench_align_speed as b
+from pathlib import Path
+data, repeat = Path(sys.argv[3]), int(sys.argv[4])
+for k in (1, 2, 3, 5):
+    if (data / f"ldcm_sample_{k}" / "gt_depth.npy").exists():
+        prior, s = b.real_prior_case(data, k)
+        A.poisson_align(prior, s)
+        print(k, b._timed_between_other_work(lambda: A.poisson_align(prior, s), repeat))
+"""
+
+
+def baseline_real_prior_times(baseline: Path, data: Path, repeat: int) -> dict:
+    """{sample: median seconds} of ``baseline``'s poisson_align on the real-prior cases."""
+    r = subprocess.run([sys.executable, "-c", _BASELINE_CODE, str(baseline), str(ROOT / "bench"),
+                        str(data), str(repeat)], capture_output=True, text=True, cwd=baseline)
+    if r.returncode != 0:
+        raise RuntimeError(f"baseline {baseline} failed:\n{r.stderr[-2000:]}")
+    return {int(k): float(t) for k, t in (line.split() for line in r.stdout.split("\n") if line.strip())}
+
+
+def real_prior_table(data: Path, repeat: int, baseline: Optional[Path] = None) -> None:
     from sfm_densify.align import poisson as P
 
+    base_before = baseline_real_prior_times(baseline, data, repeat) if baseline else {}
+    rows = []
+
     print(f"{'sample':<16}{'size':>9}{'points':>7}{'median ms':>10}{'iters':>6}{'max|dlog|':>11}"
-          f"{'rtol 1e-5 ms':>13}{'iters':>6}{'max|dlog|':>11}{'ratio':>7}{'fresh arrays ms':>16}{'ratio':>7}")
+          f"{'rtol 1e-5 ms':>13}{'iters':>6}{'max|dlog|':>11}{'ratio':>7}{'fresh arrays ms':>16}{'ratio':>7}"
+          + (f"{'baseline ms':>12}{'ratio':>7}" if baseline else ""))
     for k in (1, 2, 3, 5):
         if not (data / f"ldcm_sample_{k}" / "gt_depth.npy").exists():
             print(f"ldcm_sample_{k}: not found, skipped")
@@ -294,20 +327,36 @@ def real_prior_table(data: Path, repeat: int) -> None:
             poisson_align(prior, s)
 
         t_fresh = _timed_between_other_work(fresh, repeat)
-        print(f"ldcm_sample_{k:<4}{prior.shape[0]:>5}x{prior.shape[1]:<4}{int((s > 0).sum()):>7}{t_new * 1e3:>10.1f}"
-              f"{info['iterations']:>6}{logdiff(out, ref):>11.1e}{t_tight * 1e3:>13.1f}{info_t['iterations']:>6}"
-              f"{logdiff(tight, ref):>11.1e}{t_tight / t_new:>7.2f}x{t_fresh * 1e3:>16.1f}{t_fresh / t_new:>7.2f}x")
-    print("(default rtol 1e-4 against the previous default 1e-5, and against fresh arrays per call; "
-          "goal of issue 11: <= 20 ms per view, within 1e-4 in log depth of the direct solve)")
+        rows.append((k, t_new, f"ldcm_sample_{k:<4}{prior.shape[0]:>5}x{prior.shape[1]:<4}{int((s > 0).sum()):>7}"
+                     f"{t_new * 1e3:>10.1f}{info['iterations']:>6}{logdiff(out, ref):>11.1e}{t_tight * 1e3:>13.1f}"
+                     f"{info_t['iterations']:>6}{logdiff(tight, ref):>11.1e}{t_tight / t_new:>7.2f}x"
+                     f"{t_fresh * 1e3:>16.1f}{t_fresh / t_new:>7.2f}x"))
+    base_after = baseline_real_prior_times(baseline, data, repeat) if baseline else {}
+    for k, t_new, line in rows:
+        if k in base_before and k in base_after:
+            tb = 0.5 * (base_before[k] + base_after[k])
+            line += f"{tb * 1e3:>12.1f}{tb / t_new:>7.2f}x"
+        print(line)
+    print("(default rtol 1e-4 against the previous default 1e-5, and against fresh arrays per call"
+          + (f"; baseline: {baseline}'s poisson_align, mean of a run before and one after this table"
+             if baseline else "")
+          + "; goal of issue 11: <= 20 ms per view, within 1e-4 in log depth of the direct solve)")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--quick", action="store_true", help="fewer patterns and repeats")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="a git worktree of earlier code: its poisson_align is timed on the real priors too")
+    ap.add_argument("--real-only", action="store_true", help="only the real-prior table")
     args = ap.parse_args()
 
     print(f"load average at start: {uptime()}  (2 cores shared)")
+    if args.real_only:
+        print("== Real priors: the real LDCM samples, realistic relative prior, 1,000 points ==")
+        real_prior_table(args.data, 5 if args.quick else 15, args.baseline)
+        return
     print(compile_time())
     gt, img, src = load_view(args.data)
     prior = make_prior(gt)
@@ -333,7 +382,7 @@ def main():
     print_speed(rows2)
 
     print("\n== Real priors: the real LDCM samples, realistic relative prior, 1,000 points ==")
-    real_prior_table(args.data, 5 if args.quick else 15)
+    real_prior_table(args.data, 5 if args.quick else 15, args.baseline)
     print(f"load average at end: {uptime()}")
 
 

@@ -83,6 +83,11 @@ def test_integrable_field_with_weights_lam_and_confidence():
         ((45, 66), 80, {"holes": True}),
         ((45, 66), 80, {"confidence": True}),
         ((45, 66), 80, {"global_fit": False}),
+        # odd widths at several levels (the solver's column-split halves differ in length)
+        ((41, 75), 80, {"holes": True}),
+        ((23, 9), 12, {"confidence": True}),
+        ((1, 131), 6, {}),
+        ((97, 1), 6, {}),
     ],
 )
 def test_multigrid_matches_direct(shape, n, kwargs):

@@ -4,6 +4,32 @@
 (L_c + diag(D)) r = b for the 5-point weighted Laplacian L_c given by its padded
 float32 edge weights and returns ``(r, iterations, levels)``; a :class:`Workspace`
 holds every array of one shape between calls. See :mod:`.poisson` for the method.
+
+Layout
+------
+The caller's maps are padded (h + 2, w + 2) arrays: pixel (i, j) at [i + 1, j + 1],
+CX[i, j] the weight of the edge (i, j) -- (i, j + 1), CY[i, j] of (i, j) -- (i + 1, j)
+(padded indices); padding and invalid pixels have zero weights and a zero diagonal, so
+they never couple. Inside the solver every level is kept *column-split*: an array of
+shape (h + 2, 2, (w + 1) // 2 + 2) whose row i holds the even columns of the padded row
+in half 0 and the odd ones in half 1, pixel (i, c) (c = 0..w-1) at [i + 1, c & 1,
+(c >> 1) + 1]. A red-black colour is then one whole half of each row, and a pixel's
+left and right neighbours sit at unit stride in the other half::
+
+    half 0, index k: left = half 1 [k - 1] (weight CX[1, k - 1]), right = half 1 [k] (CX[0, k])
+    half 1, index k: left = half 0 [k]     (weight CX[0, k]),     right = half 0 [k + 1] (CX[1, k])
+
+so Gauss-Seidel sweeps and products run over contiguous rows and vectorise (a strided
+red-black sweep over the natural layout measured 3x slower). The 2x2 aggregate of coarse
+column C is index C + 1 of both halves. Half 0 holds (w + 1) // 2 pixels, half 1 w // 2;
+the entries past them are padding and are never written.
+
+The multigrid hierarchy is kept in float32 (it is only a preconditioner); the outer CG
+runs in float64 on the exact fine operator. Reductions (dot products) are compiled with
+reassociation so that they vectorise: their last bits depend on the vector width numba
+compiles for, so results are identical from run to run on one machine, not across CPUs.
+The smoothing, transfer and product arithmetic is the same, operation for operation, as
+in the natural layout.
 """
 
 from __future__ import annotations
@@ -14,112 +40,176 @@ import numba as nb
 from numba.typed import List
 import numpy as np
 
-# Every grid level is a padded (h + 2, w + 2) array: pixel (i, j) of the level is at
-# [i + 1, j + 1]. CX[i, j] is the weight of the edge (i, j) -- (i, j + 1) and CY[i, j]
-# of (i, j) -- (i + 1, j) in padded indices; padding and invalid pixels have zero
-# weights and a zero diagonal, so they never couple. The multigrid hierarchy is kept
-# in float32 (it is only a preconditioner); the outer CG runs in float64 on the exact
-# fine operator. Kernels index rows through views so that the inner loops vectorise.
-
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
+# reductions: reassociation lets LLVM split the sum into vector lanes
+_JIT_SUM = dict(_JIT, fastmath={"reassoc"})
+
+
+def split_shape(hp: int, wp: int) -> tuple[int, int, int]:
+    """The column-split shape of a padded (hp, wp) level."""
+    return hp, 2, (wp - 2 + 1) // 2 + 2
 
 
 @nb.njit(**_JIT)
-def _diag(CX, CY, D, DG, INVD):
-    h = CX.shape[0] - 2
-    w = CX.shape[1] - 2
+def _counts(w):
+    return (w + 1) // 2, w // 2
+
+
+@nb.njit(**_JIT)
+def _to_split(N, S):
+    """S (column-split) = the interior of N (natural padded); S's padding is left as is."""
+    h = N.shape[0] - 2
+    w = N.shape[1] - 2
+    n0, n1 = _counts(w)
     for i in range(1, h + 1):
-        for j in range(1, w + 1):
-            g = D[i, j] + CX[i, j - 1] + CX[i, j] + CY[i - 1, j] + CY[i, j]
-            DG[i, j] = g
-            INVD[i, j] = 1.0 / g if g > 0.0 else 0.0
+        src = N[i]
+        s0 = S[i, 0]
+        s1 = S[i, 1]
+        for k in range(n0):
+            s0[k + 1] = src[2 * k + 1]
+        for k in range(n1):
+            s1[k + 1] = src[2 * k + 2]
 
 
 @nb.njit(**_JIT)
-def _coarsen(CX, CY, D, CXc, CYc, Dc, escale):
+def _from_split(S, N):
+    """The interior of N (natural padded) = S (column-split)."""
+    h = N.shape[0] - 2
+    w = N.shape[1] - 2
+    n0, n1 = _counts(w)
+    for i in range(1, h + 1):
+        dst = N[i]
+        s0 = S[i, 0]
+        s1 = S[i, 1]
+        for k in range(n0):
+            dst[2 * k + 1] = s0[k + 1]
+        for k in range(n1):
+            dst[2 * k + 2] = s1[k + 1]
+
+
+@nb.njit(**_JIT)
+def _diag(CX, CY, D, DG, INVD, w):
+    h = CX.shape[0] - 2
+    n0, n1 = _counts(w)
+    for i in range(1, h + 1):
+        for a in range(2):
+            n = n0 if a == 0 else n1
+            cxa = CX[i, a]
+            cxo = CX[i, 1 - a]
+            cy = CY[i, a]
+            cym = CY[i - 1, a]
+            d = D[i, a]
+            dg = DG[i, a]
+            iv = INVD[i, a]
+            o = 0 if a == 1 else -1  # the left neighbour's index offset in the other half
+            for k in range(1, n + 1):
+                g = d[k] + cxo[k + o] + cxa[k] + cym[k] + cy[k]
+                dg[k] = g
+                iv[k] = 1.0 / g if g > 0.0 else 0.0
+
+
+@nb.njit(**_JIT)
+def _coarsen(CX, CY, D, CXc, CYc, Dc, escale, hc, wc):
     """Coarse operator of 2x2 aggregation: the Galerkin product P^T A P is again a
     5-point stencil (edge weights = sums of the fine edges crossing between aggregates,
     diagonal term = sum of the fine ones); its edges are scaled by ``escale`` (0.5 undoes
     the factor-2 over-stiffness of piecewise-constant aggregation on a 2D Laplacian)."""
-    hc = CXc.shape[0] - 2
-    wc = CXc.shape[1] - 2
     for I in range(1, hc + 1):
         i0 = 2 * I - 1
-        for J in range(1, wc + 1):
-            j0 = 2 * J - 1
-            dsum = D[i0, j0] + D[i0, j0 + 1] + D[i0 + 1, j0] + D[i0 + 1, j0 + 1]
-            Dc[I, J] = dsum  # padding rows/cols of D are zero
+        for C in range(wc):
+            K = C + 1  # the aggregate's fine index in both halves
+            a = C & 1
+            k = (C >> 1) + 1
+            Dc[I, a, k] = D[i0, 0, K] + D[i0, 1, K] + D[i0 + 1, 0, K] + D[i0 + 1, 1, K]
             cx = 0.0
             cy = 0.0
-            if J < wc:
-                cx = CX[i0, j0 + 1] + CX[i0 + 1, j0 + 1]
+            if C + 1 < wc:
+                cx = CX[i0, 1, K] + CX[i0 + 1, 1, K]
             if I < hc:
-                cy = CY[i0 + 1, j0] + CY[i0 + 1, j0 + 1]
-            CXc[I, J] = cx * escale
-            CYc[I, J] = cy * escale
+                cy = CY[i0 + 1, 0, K] + CY[i0 + 1, 1, K]
+            CXc[I, a, k] = cx * escale
+            CYc[I, a, k] = cy * escale
 
 
 @nb.njit(**_JIT)
-def _alloc_hierarchy(hp, wp, coarsest):
-    """Zeroed float32 arrays of every level for a padded (hp, wp) fine level: typed lists
-    (fine first) of CX, CY, D, DG, INVD, X, B. The fine CX, CY, D slots are placeholders
-    that :func:`_fill_hierarchy` replaces by the system's own arrays."""
-    CXs = List()
-    CYs = List()
-    Ds = List()
-    DGs = List()
-    IVs = List()
-    Xs = List()
-    Bs = List()
-    while True:
-        CXs.append(np.zeros((hp, wp), dtype=np.float32))
-        CYs.append(np.zeros((hp, wp), dtype=np.float32))
-        Ds.append(np.zeros((hp, wp), dtype=np.float32))
-        DGs.append(np.zeros((hp, wp), dtype=np.float32))
-        IVs.append(np.zeros((hp, wp), dtype=np.float32))
-        Xs.append(np.zeros((hp, wp), dtype=np.float32))
-        Bs.append(np.zeros((hp, wp), dtype=np.float32))
-        h, w = hp - 2, wp - 2
-        if h * w <= coarsest or (h == 1 and w == 1):
-            break
-        hp, wp = (h + 1) // 2 + 2, (w + 1) // 2 + 2
-    return CXs, CYs, Ds, DGs, IVs, Xs, Bs
+def _level_dims(h, w, coarsest):
+    """Natural (h, w) of every level, fine first."""
+    hs = [h]
+    ws = [w]
+    while not (h * w <= coarsest or (h == 1 and w == 1)):
+        h, w = (h + 1) // 2, (w + 1) // 2
+        hs.append(h)
+        ws.append(w)
+    return np.array(hs), np.array(ws)
+
+
+def _alloc_hierarchy(h, w, coarsest):
+    """Zeroed float32 column-split arrays of every level for a fine level of (h, w)
+    pixels, carved from one block: typed lists (fine first) of CX, CY, D, DG, INVD, X,
+    B, and the natural widths. One block of several MB gets transparent huge pages
+    (numpy advises them above 4 MB); separate arrays of about 1 MB each do not, and
+    the solver's passes then miss the TLB."""
+    hs, wd = _level_dims(h, w, coarsest)
+    shapes = [(int(hs[l]) + 2, 2, (int(wd[l]) + 1) // 2 + 2) for l in range(len(hs))]
+    pool = _Pool(np.float32, 7 * sum(int(np.prod(sh)) for sh in shapes))
+    lists = [List() for _ in range(7)]
+    for sh in shapes:
+        for lst in lists:
+            lst.append(pool.take(sh))
+    return (*lists, wd)
+
+
+class _Pool:
+    """Zeroed arrays carved from one allocation, each starting on a 64-byte boundary."""
+
+    def __init__(self, dtype, n_items: int, n_arrays: int = 64):
+        self.dtype = np.dtype(dtype)
+        self.align = 64 // self.dtype.itemsize
+        self.buf = np.zeros(n_items + self.align * (n_arrays + 1), dtype=self.dtype)
+        self.pos = (-(self.buf.ctypes.data // self.dtype.itemsize)) % self.align
+
+    def take(self, shape) -> np.ndarray:
+        n = int(np.prod(shape))
+        out = self.buf[self.pos:self.pos + n].reshape(shape)
+        self.pos += n + (-n) % self.align
+        if self.pos > len(self.buf):
+            raise ValueError("pool exhausted")
+        return out
 
 
 @nb.njit(**_JIT)
-def _fill_hierarchy(CX0, CY0, D0, escale, CXs, CYs, Ds, DGs, IVs):
-    """The float32 multigrid hierarchy of the fine level (padded float32 arrays) into
-    the arrays of :func:`_alloc_hierarchy` (every interior entry is rewritten, the
-    padding stays zero); returns the coarsest level's Cholesky factor."""
-    CXs[0] = CX0
-    CYs[0] = CY0
-    Ds[0] = D0
+def _fill_hierarchy(escale, CXs, CYs, Ds, DGs, IVs, wd):
+    """The float32 multigrid hierarchy below the fine level (whose CX, CY, D are
+    filled): every interior entry is rewritten, the padding stays zero. Returns the
+    coarsest level's Cholesky factor."""
     L = len(CXs)
     for l in range(L):
-        _diag(CXs[l], CYs[l], Ds[l], DGs[l], IVs[l])
+        _diag(CXs[l], CYs[l], Ds[l], DGs[l], IVs[l], wd[l])
         if l + 1 < L:
-            _coarsen(CXs[l], CYs[l], Ds[l], CXs[l + 1], CYs[l + 1], Ds[l + 1], escale)
-    return _dense_factor(CXs[L - 1], CYs[L - 1], DGs[L - 1])
+            _coarsen(CXs[l], CYs[l], Ds[l], CXs[l + 1], CYs[l + 1], Ds[l + 1], escale,
+                     CXs[l + 1].shape[0] - 2, wd[l + 1])
+    return _dense_factor(CXs[L - 1], CYs[L - 1], DGs[L - 1], wd[L - 1])
 
 
 @nb.njit(**_JIT)
-def _dense_factor(CX, CY, DG):
+def _dense_factor(CX, CY, DG, w):
     """Cholesky factor (float64, lower) of the coarsest operator; empty aggregates
     (zero diagonal) get an identity row."""
     h = CX.shape[0] - 2
-    w = CX.shape[1] - 2
     n = h * w
     A = np.zeros((n, n))
     for i in range(1, h + 1):
-        for j in range(1, w + 1):
-            p = (i - 1) * w + (j - 1)
-            A[p, p] = DG[i, j] if DG[i, j] > 0.0 else 1.0
-            if j < w:
-                A[p, p + 1] = -CX[i, j]
-                A[p + 1, p] = -CX[i, j]
+        for c in range(w):
+            a = c & 1
+            k = (c >> 1) + 1
+            p = (i - 1) * w + c
+            A[p, p] = DG[i, a, k] if DG[i, a, k] > 0.0 else 1.0
+            if c + 1 < w:
+                A[p, p + 1] = -CX[i, a, k]
+                A[p + 1, p] = -CX[i, a, k]
             if i < h:
-                A[p, p + w] = -CY[i, j]
-                A[p + w, p] = -CY[i, j]
+                A[p, p + w] = -CY[i, a, k]
+                A[p + w, p] = -CY[i, a, k]
     Lc = np.zeros((n, n))
     for c in range(n):
         s = A[c, c]
@@ -135,14 +225,13 @@ def _dense_factor(CX, CY, DG):
 
 
 @nb.njit(**_JIT)
-def _dense_solve(Lc, X, B, DG):
+def _dense_solve(Lc, X, B, DG, w):
     h = X.shape[0] - 2
-    w = X.shape[1] - 2
     n = h * w
     y = np.empty(n)
     for i in range(1, h + 1):
-        for j in range(1, w + 1):
-            y[(i - 1) * w + (j - 1)] = B[i, j]
+        for c in range(w):
+            y[(i - 1) * w + c] = B[i, c & 1, (c >> 1) + 1]
     for c in range(n):
         s = y[c]
         for q in range(c):
@@ -154,38 +243,64 @@ def _dense_solve(Lc, X, B, DG):
             s -= Lc[q, c] * y[q]
         y[c] = s / Lc[c, c]
     for i in range(1, h + 1):
-        for j in range(1, w + 1):
-            X[i, j] = y[(i - 1) * w + (j - 1)] if DG[i, j] > 0.0 else 0.0
+        for c in range(w):
+            a = c & 1
+            k = (c >> 1) + 1
+            X[i, a, k] = y[(i - 1) * w + c] if DG[i, a, k] > 0.0 else 0.0
+
+
+# Colours: red is (i + c) odd in padded row i and interior column c (the natural
+# layout's (i + j) even with j = c + 1), i.e. half (i + 1) & 1 of row i; black is half i & 1.
 
 
 @nb.njit(**_JIT)
-def _row_first(X, B, IV, i, w, color):
-    x0 = X[i]
-    b = B[i]
-    iv = IV[i]
-    for j in range(1, w + 1):
-        x0[j] = b[j] * iv[j] if ((i + j) & 1) == color else 0.0
+def _relax_half(X, B, CX, CY, IV, i, a, n):
+    """Gauss-Seidel update of half ``a`` of row ``i`` (n pixels, all of one colour)."""
+    x0 = X[i, a]
+    o = X[i, 1 - a]
+    xm = X[i - 1, a]
+    xp = X[i + 1, a]
+    b = B[i, a]
+    cxa = CX[i, a]
+    cxo = CX[i, 1 - a]
+    cym = CY[i - 1, a]
+    cy = CY[i, a]
+    iv = IV[i, a]
+    if a == 0:
+        for k in range(1, n + 1):
+            x0[k] = (b[k] + cxo[k - 1] * o[k - 1] + cxa[k] * o[k]
+                     + cym[k] * xm[k] + cy[k] * xp[k]) * iv[k]
+    else:
+        for k in range(1, n + 1):
+            x0[k] = (b[k] + cxo[k] * o[k] + cxa[k] * o[k + 1]
+                     + cym[k] * xm[k] + cy[k] * xp[k]) * iv[k]
 
 
 @nb.njit(**_JIT)
-def _row_relax(X, B, CX, CY, IV, i, w, color):
-    j0 = 1 if ((i + 1) & 1) == color else 2
-    x0 = X[i]
-    xm = X[i - 1]
-    xp = X[i + 1]
-    b = B[i]
-    cx = CX[i]
-    cy = CY[i]
-    cym = CY[i - 1]
-    iv = IV[i]
-    for t in range((w - j0) // 2 + 1):
-        j = j0 + 2 * t
-        x0[j] = (b[j] + cx[j - 1] * x0[j - 1] + cx[j] * x0[j + 1]
-                 + cym[j] * xm[j] + cy[j] * xp[j]) * iv[j]
+def _residual_half(R, X, B, CX, CY, DG, i, a, n):
+    """R[1..n] = (B - A X) on half ``a`` of row ``i``."""
+    x0 = X[i, a]
+    o = X[i, 1 - a]
+    xm = X[i - 1, a]
+    xp = X[i + 1, a]
+    b = B[i, a]
+    cxa = CX[i, a]
+    cxo = CX[i, 1 - a]
+    cym = CY[i - 1, a]
+    cy = CY[i, a]
+    dg = DG[i, a]
+    if a == 0:
+        for k in range(1, n + 1):
+            R[k] = b[k] - (dg[k] * x0[k] - cxo[k - 1] * o[k - 1] - cxa[k] * o[k]
+                           - cym[k] * xm[k] - cy[k] * xp[k])
+    else:
+        for k in range(1, n + 1):
+            R[k] = b[k] - (dg[k] * x0[k] - cxo[k] * o[k] - cxa[k] * o[k + 1]
+                           - cym[k] * xm[k] - cy[k] * xp[k])
 
 
 @nb.njit(**_JIT)
-def _pre_fused(X, B, CX, CY, IV, DG, Bc):
+def _pre_fused(X, B, CX, CY, IV, DG, Bc, w):
     """One red-black pre-smoothing from a zero guess and the restriction of the
     residual, in a single pass over the rows (red row t, black row t - 1 and the red
     residual of row t - 2 depend only on rows already done): red pixels from the zero
@@ -193,67 +308,99 @@ def _pre_fused(X, B, CX, CY, IV, DG, Bc):
     over each 2x2 aggregate of (B - A X), evaluated at the red pixels only (it is exactly
     zero at the black ones right after they were relaxed)."""
     h = X.shape[0] - 2
-    w = X.shape[1] - 2
-    Bc[:, :] = 0.0
+    n0, n1 = _counts(w)
+    R = np.empty(X.shape[2])
+    Bc[:, :, :] = 0.0
     for t in range(1, h + 3):
         if t <= h:
-            _row_first(X, B, IV, t, w, 0)
+            a = (t + 1) & 1
+            x0 = X[t, a]
+            b = B[t, a]
+            iv = IV[t, a]
+            for k in range(1, (n0 if a == 0 else n1) + 1):
+                x0[k] = b[k] * iv[k]
         i = t - 1
         if 1 <= i <= h:
-            _row_relax(X, B, CX, CY, IV, i, w, 1)
+            a = i & 1
+            _relax_half(X, B, CX, CY, IV, i, a, n0 if a == 0 else n1)
         i = t - 2
         if 1 <= i <= h:
-            j0 = 1 if ((i + 1) & 1) == 0 else 2
-            x0 = X[i]
-            xm = X[i - 1]
-            xp = X[i + 1]
-            b = B[i]
-            cx = CX[i]
-            cy = CY[i]
-            cym = CY[i - 1]
-            dg = DG[i]
-            bc = Bc[(i + 1) >> 1]
-            for s in range((w - j0) // 2 + 1):
-                j = j0 + 2 * s
-                bc[(j + 1) >> 1] += b[j] - (dg[j] * x0[j] - cx[j - 1] * x0[j - 1]
-                                            - cx[j] * x0[j + 1] - cym[j] * xm[j] - cy[j] * xp[j])
+            a = (i + 1) & 1
+            n = n0 if a == 0 else n1
+            _residual_half(R, X, B, CX, CY, DG, i, a, n)
+            # fine index k is coarse column k - 1: half (k - 1) & 1, index ((k - 1) >> 1) + 1
+            bc0 = Bc[(i + 1) >> 1, 0]
+            bc1 = Bc[(i + 1) >> 1, 1]
+            R[n + 1] = 0.0  # (n odd: the pair's second half is padding)
+            for t in range((n + 1) // 2):
+                bc0[t + 1] += R[2 * t + 1]
+                bc1[t + 1] += R[2 * t + 2]
+
+
+@nb.njit(**_JIT_SUM)
+def _dot_half_rows(r, X, i, n0, n1):
+    s = 0.0
+    r0 = r[i, 0]
+    x0 = X[i, 0]
+    for k in range(1, n0 + 1):
+        s += np.float64(r0[k]) * np.float64(x0[k])
+    r1 = r[i, 1]
+    x1 = X[i, 1]
+    for k in range(1, n1 + 1):
+        s += np.float64(r1[k]) * np.float64(x1[k])
+    return s
 
 
 @nb.njit(**_JIT)
-def _post_fused(X, Xc, B, CX, CY, IV, r, do_dot):
+def _post_fused(X, Xc, B, CX, CY, IV, r, do_dot, w):
     """Prolongation, black then red relaxation and (``do_dot``) the dot product r . X
     in a single pass over the rows: X += P Xc with P the piecewise-constant prolongation
     of 2x2 aggregation, Gauss-Seidel on the black then the red pixels; returns r . X
     (0 without ``do_dot``)."""
     h = X.shape[0] - 2
-    w = X.shape[1] - 2
-    wc = Xc.shape[1] - 2
+    n0, n1 = _counts(w)
+    V = np.empty(X.shape[2])
     s = 0.0
     for t in range(1, h + 3):
         if t <= h:
-            x0 = X[t]
-            xc = Xc[(t + 1) >> 1]
-            for J in range(1, wc + 1):
-                v = xc[J]
-                x0[2 * J - 1] += v
-                if 2 * J <= w:
-                    x0[2 * J] += v
+            xc0 = Xc[(t + 1) >> 1, 0]
+            xc1 = Xc[(t + 1) >> 1, 1]
+            # V[k] = the coarse value of fine index k (coarse column k - 1); one
+            # interleaving loop, so that it vectorises
+            for u in range((n0 + 1) // 2):
+                V[2 * u + 1] = xc0[u + 1]
+                V[2 * u + 2] = xc1[u + 1]
+            x0 = X[t, 0]
+            for k in range(1, n0 + 1):
+                x0[k] += V[k]
+            x1 = X[t, 1]
+            for k in range(1, n1 + 1):
+                x1[k] += V[k]
         i = t - 1
         if 1 <= i <= h:
-            _row_relax(X, B, CX, CY, IV, i, w, 1)
+            a = i & 1
+            _relax_half(X, B, CX, CY, IV, i, a, n0 if a == 0 else n1)
         i = t - 2
         if 1 <= i <= h:
-            _row_relax(X, B, CX, CY, IV, i, w, 0)
+            a = (i + 1) & 1
+            _relax_half(X, B, CX, CY, IV, i, a, n0 if a == 0 else n1)
             if do_dot:
-                x0 = X[i]
-                ri = r[i]
-                for j in range(1, w + 1):
-                    s += ri[j] * x0[j]
+                s += _dot_half_rows(r, X, i, n0, n1)
+    return s
+
+
+@nb.njit(**_JIT_SUM)
+def _dot_rz(r, Z, w):
+    h = r.shape[0] - 2
+    n0, n1 = _counts(w)
+    s = 0.0
+    for i in range(1, h + 1):
+        s += _dot_half_rows(r, Z, i, n0, n1)
     return s
 
 
 @nb.njit(**_JIT)
-def _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, r):
+def _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, r, wd):
     """Xs[0] = one symmetric V-cycle applied to Bs[0] (= float32 r) from a zero guess:
     on each level red-black pre-smoothing and restriction (_pre_fused) down to the dense
     coarsest solve, then prolongation and black-red post-smoothing (_post_fused) back up.
@@ -261,220 +408,215 @@ def _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, r):
     positive definite preconditioner. Returns r . Xs[0]."""
     L = len(Xs)
     for l in range(L - 1):
-        _pre_fused(Xs[l], Bs[l], CXs[l], CYs[l], IVs[l], DGs[l], Bs[l + 1])
-    _dense_solve(Lc, Xs[L - 1], Bs[L - 1], DGs[L - 1])
+        _pre_fused(Xs[l], Bs[l], CXs[l], CYs[l], IVs[l], DGs[l], Bs[l + 1], wd[l])
+    _dense_solve(Lc, Xs[L - 1], Bs[L - 1], DGs[L - 1], wd[L - 1])
     s = 0.0
     for l in range(L - 2, -1, -1):
-        s = _post_fused(Xs[l], Xs[l + 1], Bs[l], CXs[l], CYs[l], IVs[l], r, l == 0)
+        s = _post_fused(Xs[l], Xs[l + 1], Bs[l], CXs[l], CYs[l], IVs[l], r, l == 0, wd[l])
     if L == 1:
-        s = _dot_rz(r, Xs[0])
+        s = _dot_rz(r, Xs[0], wd[0])
     return s
 
 
-@nb.njit(**_JIT)
-def _row_matvec(Q, P, CX, CY, D, i, w):
-    q = Q[i]
-    p0 = P[i]
-    pm = P[i - 1]
-    pp = P[i + 1]
-    cx = CX[i]
-    cy = CY[i]
-    cym = CY[i - 1]
-    d = D[i]
-    s = 0.0
-    for j in range(1, w + 1):
-        pj = np.float64(p0[j])
-        v = (np.float64(d[j]) * pj
-             + np.float64(cx[j - 1]) * (pj - np.float64(p0[j - 1]))
-             + np.float64(cx[j]) * (pj - np.float64(p0[j + 1]))
-             + np.float64(cym[j]) * (pj - np.float64(pm[j]))
-             + np.float64(cy[j]) * (pj - np.float64(pp[j])))
-        q[j] = v
-        s += pj * v
-    return s
-
-
-@nb.njit(**_JIT)
-def _row_matvec32(Q, P, CX, CY, D, i, w):
+@nb.njit(**_JIT_SUM)
+def _matvec32_half(Q, P, CX, CY, D, i, a, n):
     # float32 arithmetic (the differences p_j - p_n are exact for nearby values);
     # only the dot product accumulates in float64
-    q = Q[i]
-    p0 = P[i]
-    pm = P[i - 1]
-    pp = P[i + 1]
-    cx = CX[i]
-    cy = CY[i]
-    cym = CY[i - 1]
-    d = D[i]
+    q = Q[i, a]
+    p0 = P[i, a]
+    o = P[i, 1 - a]
+    pm = P[i - 1, a]
+    pp = P[i + 1, a]
+    cxa = CX[i, a]
+    cxo = CX[i, 1 - a]
+    cym = CY[i - 1, a]
+    cy = CY[i, a]
+    d = D[i, a]
+    lo = -1 if a == 0 else 0
     s = 0.0
-    for j in range(1, w + 1):
-        pj = p0[j]
-        v = (d[j] * pj + cx[j - 1] * (pj - p0[j - 1]) + cx[j] * (pj - p0[j + 1])
-             + cym[j] * (pj - pm[j]) + cy[j] * (pj - pp[j]))
-        q[j] = v
+    for k in range(1, n + 1):
+        pj = p0[k]
+        v = (d[k] * pj + cxo[k + lo] * (pj - o[k + lo]) + cxa[k] * (pj - o[k + lo + 1])
+             + cym[k] * (pj - pm[k]) + cy[k] * (pj - pp[k]))
+        q[k] = v
         s += np.float64(pj) * np.float64(v)
     return s
 
 
 @nb.njit(**_JIT)
-def _matvec_dot(Q, P, CX, CY, D):
-    """Q = A P in float64 with the float32-stored weights; returns P . Q."""
+def _xp_update_matvec(x, alpha, P, Z, beta, Q, CX, CY, D, w):
+    """x += alpha P (the previous step's update, deferred to this pass), P = Z + beta P,
+    then Q = A P (P, Z, Q float32, x float64); returns P . Q. One pass: row t of P is
+    updated before row t - 1 of Q is formed."""
     h = P.shape[0] - 2
-    w = P.shape[1] - 2
-    s = 0.0
-    for i in range(1, h + 1):
-        s += _row_matvec(Q, P, CX, CY, D, i, w)
-    return s
-
-
-@nb.njit(**_JIT)
-def _p_update_matvec(P, Z, beta, Q, CX, CY, D):
-    """P = Z + beta P, then Q = A P (all float32); returns P . Q. One pass: row t of
-    P is updated before row t - 1 of Q is formed."""
-    h = P.shape[0] - 2
-    w = P.shape[1] - 2
+    n0, n1 = _counts(w)
     s = 0.0
     for t in range(1, h + 2):
         if t <= h:
-            pi = P[t]
-            zi = Z[t]
-            for j in range(1, w + 1):
-                pi[j] = zi[j] + beta * pi[j]
+            for a in range(2):
+                pi = P[t, a]
+                zi = Z[t, a]
+                xi = x[t, a]
+                for k in range(1, (n0 if a == 0 else n1) + 1):
+                    xi[k] += alpha * np.float64(pi[k])
+                    pi[k] = zi[k] + beta * pi[k]
         if t >= 2:
-            s += _row_matvec32(Q, P, CX, CY, D, t - 1, w)
+            s += _matvec32_half(Q, P, CX, CY, D, t - 1, 0, n0)
+            s += _matvec32_half(Q, P, CX, CY, D, t - 1, 1, n1)
+    return s
+
+
+@nb.njit(**_JIT_SUM)
+def _r_update(R, Q, alpha, w):
+    """R -= alpha Q (float32, the residual); returns |R|^2 in float64."""
+    h = R.shape[0] - 2
+    n0, n1 = _counts(w)
+    s = 0.0
+    for i in range(1, h + 1):
+        for a in range(2):
+            ri = R[i, a]
+            qi = Q[i, a]
+            for k in range(1, (n0 if a == 0 else n1) + 1):
+                v = ri[k] - alpha * qi[k]
+                ri[k] = v
+                s += np.float64(v) * np.float64(v)
     return s
 
 
 @nb.njit(**_JIT)
-def _cg_update(x, r, p, q, a, B0):
-    """x += a p, r -= a q, B0 = float32(r); returns |r|^2."""
+def _x_update(x, alpha, P, w):
     h = x.shape[0] - 2
-    w = x.shape[1] - 2
+    n0, n1 = _counts(w)
+    for i in range(1, h + 1):
+        for a in range(2):
+            xi = x[i, a]
+            pi = P[i, a]
+            for k in range(1, (n0 if a == 0 else n1) + 1):
+                xi[k] += alpha * np.float64(pi[k])
+
+
+@nb.njit(**_JIT_SUM)
+def _true_residual(R, x, b, CX, CY, D, w):
+    """R = float32(b - A x), the product in float64; returns |b - A x|^2."""
+    h = x.shape[0] - 2
+    n0, n1 = _counts(w)
     s = 0.0
     for i in range(1, h + 1):
-        xi = x[i]
-        ri = r[i]
-        pi = p[i]
-        qi = q[i]
-        bi = B0[i]
-        for j in range(1, w + 1):
-            xi[j] += a * np.float64(pi[j])
-            v = ri[j] - a * qi[j]
-            ri[j] = v
-            bi[j] = v
-            s += v * v
+        x0 = x[i]
+        xm = x[i - 1]
+        xp = x[i + 1]
+        for a in range(2):
+            n = n0 if a == 0 else n1
+            p0 = x0[a]
+            o = x0[1 - a]
+            pm = xm[a]
+            pp = xp[a]
+            cxa = CX[i, a]
+            cxo = CX[i, 1 - a]
+            cym = CY[i - 1, a]
+            cy = CY[i, a]
+            d = D[i, a]
+            bi = b[i, a]
+            ri = R[i, a]
+            lo = -1 if a == 0 else 0
+            for k in range(1, n + 1):
+                pj = p0[k]
+                v = bi[k] - (np.float64(d[k]) * pj
+                             + np.float64(cxo[k + lo]) * (pj - o[k + lo])
+                             + np.float64(cxa[k]) * (pj - o[k + lo + 1])
+                             + np.float64(cym[k]) * (pj - pm[k])
+                             + np.float64(cy[k]) * (pj - pp[k]))
+                ri[k] = v
+                s += v * v
     return s
 
 
 @nb.njit(**_JIT)
-def _dot_rz(r, Z):
-    h = r.shape[0] - 2
-    w = r.shape[1] - 2
-    s = 0.0
-    for i in range(1, h + 1):
-        ri = r[i]
-        zi = Z[i]
-        for j in range(1, w + 1):
-            s += ri[j] * zi[j]
-    return s
-
-
-@nb.njit(**_JIT)
-def _true_residual(r, x, b, q, CX, CY, D, B0):
-    """r = b - A x in float64 (B0 = float32 r); returns |r|^2."""
-    _matvec_dot(q, x, CX, CY, D)
-    hp, wp = x.shape
-    s = 0.0
-    for i in range(hp):
-        for j in range(wp):
-            v = b[i, j] - q[i, j]
-            r[i, j] = v
-            B0[i, j] = v
-            s += v * v
-    return s
-
-
-@nb.njit(**_JIT)
-def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, r, q, q32, p):
-    """Multigrid-preconditioned CG on the fine level. x, b: padded float64; CX, CY, D:
-    the padded float32 fine weights (the system as stored). Residual and iterate are
-    float64; search directions and A p are float32, so the recursive residual may
-    drift: on convergence the true residual is recomputed in float64 and CG restarts
-    from it unless ||b - A x||_2 <= rtol ||b||_2. Returns the number of iterations."""
-    hp, wp = x.shape
-    bn2 = _dot_rz(b, b)
+def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, wd):
+    """Multigrid-preconditioned CG on the fine level. x, b: column-split float64; CX,
+    CY, D: the column-split float32 fine weights (the system as stored). The iterate is
+    float64; the residual (held in Bs[0], the V-cycle's right-hand side), the search
+    directions and A p are float32, so the recursive residual may drift: on convergence
+    the true residual is recomputed in float64 and CG restarts from it unless
+    ||b - A x||_2 <= rtol ||b||_2 (mixed-precision iterative refinement). Returns the
+    number of iterations."""
+    w = wd[0]
+    bn2 = _dot_rz(b, b, w)
     if bn2 == 0.0:
-        x[:, :] = 0.0
+        x[:, :, :] = 0.0
         return 0
     tol2 = rtol * rtol * bn2
-    B0 = Bs[0]
+    R = Bs[0]
     Z = Xs[0]
+    R[:, :, :] = b  # zero initial guess: r = b without a product
     it = 0
-    first = True
+    pq = 1.0
     while it < maxiter:
-        if first and not np.any(x):
-            # zero initial guess: r = b without a product
-            rn2 = 0.0
-            for i in range(hp):
-                for j in range(wp):
-                    r[i, j] = b[i, j]
-                    B0[i, j] = b[i, j]
-            rn2 = bn2
-        else:
-            rn2 = _true_residual(r, x, b, q, CX, CY, D, B0)
-        first = False
-        if rn2 <= tol2:
-            break
-        rz = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, r)
+        rz = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, R, wd)
         beta = 0.0
+        alpha = 0.0  # the step not yet added to x (the next product pass adds it)
         while it < maxiter:
             it += 1
-            pq = _p_update_matvec(p, Z, beta, q32, CX, CY, D)
+            pq = _xp_update_matvec(x, alpha, p, Z, beta, q, CX, CY, D, w)
+            alpha = 0.0
             if not pq > 0.0:
                 break
-            a = rz / pq
-            rn2 = _cg_update(x, r, p, q32, a, B0)
+            alpha = rz / pq
+            rn2 = _r_update(R, q, alpha, w)
             if rn2 <= tol2:
                 break
-            rz_new = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, r)
+            rz_new = _precondition(CXs, CYs, DGs, IVs, Xs, Bs, Lc, R, wd)
             beta = rz_new / rz
             rz = rz_new
+        if alpha != 0.0:
+            _x_update(x, alpha, p, w)
         if not pq > 0.0:
+            break
+        if _true_residual(R, x, b, CX, CY, D, w) <= tol2:
             break
     return it
 
 
 @nb.njit(**_JIT)
-def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, Bs, x, r, q, q32, p):
-    Lc = _fill_hierarchy(CX, CY, D, escale, CXs, CYs, Ds, DGs, IVs)
-    x[:, :] = 0.0
-    p[:, :] = 0.0
-    it = _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, r, q, q32, p)
+def _solve_in(CXn, CYn, Dn, bn, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, Bs, wd,
+              b, x, q, p, xn):
+    _to_split(CXn, CXs[0])
+    _to_split(CYn, CYs[0])
+    _to_split(Dn, Ds[0])
+    _to_split(bn, b)
+    Lc = _fill_hierarchy(escale, CXs, CYs, Ds, DGs, IVs, wd)
+    x[:, :, :] = 0.0
+    p[:, :, :] = 0.0
+    it = _pcg(x, b, CXs[0], CYs[0], Ds[0], CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, wd)
+    _from_split(x, xn)
     return it, len(Xs)
 
 
 class Workspace:
-    """Every array the solver needs for one padded fine shape (about 60 bytes per
+    """Every array the solver needs for one padded fine shape (about 90 bytes per
     pixel), kept between calls: fresh arrays of that size cost page faults on each
     call, which measured up to a third of the solve."""
 
     def __init__(self, shape: tuple[int, int], coarsest: int):
         hp, wp = shape
         self.key = (hp, wp, coarsest)
-        self.levels = _alloc_hierarchy(hp, wp, coarsest)
-        self.x = np.zeros((hp, wp))
-        self.r = np.zeros((hp, wp))
-        self.q = np.zeros((hp, wp))
-        self.q32 = np.zeros((hp, wp), dtype=np.float32)
-        self.p = np.zeros((hp, wp), dtype=np.float32)
+        self.levels = _alloc_hierarchy(hp - 2, wp - 2, coarsest)
+        split = split_shape(hp, wp)
+        n = int(np.prod(split))
+        f64 = _Pool(np.float64, 2 * n + hp * wp)
+        self.b, self.x, self.xn = f64.take(split), f64.take(split), f64.take((hp, wp))
+        f32 = _Pool(np.float32, 2 * n)
+        self.q, self.p = f32.take(split), f32.take(split)
 
 
 def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace=None):
     """Build the hierarchy and run the preconditioned CG in ``workspace`` (a
-    :class:`Workspace` of this shape; a new one if None). Returns (r padded float64,
-    a view into the workspace; iterations; levels)."""
+    :class:`Workspace` of this shape; a new one if None). CX, CY, D: padded (natural
+    layout) float32; b: padded float64. Returns (r padded float64, a view into the
+    workspace; iterations; levels)."""
     ws = workspace if workspace is not None else Workspace(CX.shape, coarsest)
     if ws.key != (CX.shape[0], CX.shape[1], coarsest):
         raise ValueError(f"workspace {ws.key} does not fit {CX.shape} / coarsest {coarsest}")
-    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.x, ws.r, ws.q, ws.q32, ws.p)
-    return ws.x, it, levels
+    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.b, ws.x, ws.q,
+                           ws.p, ws.xn)
+    return ws.xn, it, levels

@@ -36,9 +36,12 @@ aggregation-multigrid V-cycle per iteration: piecewise-constant 2x2 aggregation,
 Galerkin coarse operators (again 5-point stencils; their edges scaled by 0.5, which
 undoes the over-stiffness of plain aggregation), one red-black Gauss-Seidel sweep
 before and after the coarse correction, a dense Cholesky solve on the coarsest level
-(<= 100 pixels). Numba kernels (``cache=True``), each pass fused over the rows;
-hierarchy in float32, iterate and residual in float64, stopping on the true float64
-residual ||b - A r|| <= rtol ||b||. Memory is linear in the pixel count, and the
+(<= 100 pixels). Numba kernels (``cache=True``), each pass fused over the rows and
+run over column-split rows (even and odd columns apart, so that a red-black colour is
+contiguous and vectorises: see ``_multigrid``); hierarchy, residual and search
+directions in float32, iterate in float64, stopping on the true residual
+||b - A r|| <= rtol ||b|| recomputed in float64 (CG restarts from it when the float32
+recursion drifted). Memory is linear in the pixel count, and the
 iteration count does not grow with the number of anchors (a V-cycle removes the smooth
 error that plain CG would need many iterations for). The first call in a fresh
 environment compiles the kernels; later processes load them from numba's cache.
@@ -156,8 +159,9 @@ class PoissonSystem:
 def _assemble(vm, rel, a, b, floor, c, conf, has_conf, eps, F, CX, CY, D):
     """F = log(max(a * rel + b, floor)) + c on ``vm`` and 0 elsewhere (the log prior, in one
     pass: numpy's float64 log alone took 3 ms per 480x640 view); padded edge weights CX, CY
-    (c_pq = (c_p + c_q) / 2 between valid 4-neighbours), D = eps on valid pixels (outputs
-    zero-initialised). Row loops without branches on the edges, so that they vectorise."""
+    (c_pq = (c_p + c_q) / 2 between valid 4-neighbours), D = eps on valid pixels. Every
+    interior entry is written except CX's last column and CY's last row, which (with the
+    padding) must be zero. Row loops without branches on the edges, so that they vectorise."""
     H, W = vm.shape
     for i in range(H):
         v = vm[i]
@@ -300,8 +304,10 @@ def poisson_system(
         b_p = np.zeros((H + 2, W + 2))
     else:
         f, cx_p, cy_p, d_p, b_p = (_arrays[k] for k in ("f", "cx_p", "cy_p", "d_p", "b_p"))
-        for a in (cx_p, cy_p, d_p, b_p):
-            a.fill(0)
+        # _assemble rewrites every interior entry of cx_p, cy_p and d_p that can be
+        # non-zero (the last column of cx_p, the last row of cy_p and the padding are
+        # never written); the anchors only add to b_p
+        b_p.fill(0)
     # f = log(max(gain * D_r + shift, floor)) + offset; without the global fit floor is 0,
     # as vm holds only pixels with D_r > 0
     gain, shift, offset = (float(alpha), float(beta), 0.0) if global_fit else (1.0, 0.0, logscale)
@@ -467,8 +473,8 @@ def poisson_align(
     rtol : float
         Relative residual of the multigrid solve (see :func:`solve_poisson_system`). The
         default 1e-4 keeps the log depth within 4e-5 of the direct solve on every pattern
-        and variant of ``bench/bench_align_speed.py`` (1e-5: within 3e-6, two more
-        iterations, about 8 ms more per 480x640 view with a real prior).
+        and variant of ``bench/bench_align_speed.py``, and within 9e-6 on its real priors
+        (1e-5: within 2e-6, one or two more iterations, up to 35% more time).
     skip_below : float
         No multigrid solve where every anchor's log residual to the global fit is at most
         this: the correction is bounded by the largest one (:class:`PoissonSystem`), so the
