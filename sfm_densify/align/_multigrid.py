@@ -1,9 +1,10 @@
 """Numba kernels of the multigrid-preconditioned CG solver of :mod:`.poisson` (private).
 
 ``solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace)`` solves
-(L_c + diag(D)) r = b for the 5-point weighted Laplacian L_c given by its padded
-float32 edge weights and returns ``(r, iterations, levels)``; a :class:`Workspace`
-holds every array of one shape between calls. See :mod:`.poisson` for the method.
+(L_c + diag(D)) r = b for the 5-point weighted Laplacian L_c given by its column-split
+float32 edge weights (layout below) and returns ``(r, iterations, levels)`` with r in
+the natural padded layout; a :class:`Workspace` holds every array of one shape between
+calls. See :mod:`.poisson` for the method.
 
 Layout
 ------
@@ -56,22 +57,6 @@ def _counts(w):
 
 
 @nb.njit(**_JIT)
-def _to_split(N, S):
-    """S (column-split) = the interior of N (natural padded); S's padding is left as is."""
-    h = N.shape[0] - 2
-    w = N.shape[1] - 2
-    n0, n1 = _counts(w)
-    for i in range(1, h + 1):
-        src = N[i]
-        s0 = S[i, 0]
-        s1 = S[i, 1]
-        for k in range(n0):
-            s0[k + 1] = src[2 * k + 1]
-        for k in range(n1):
-            s1[k + 1] = src[2 * k + 2]
-
-
-@nb.njit(**_JIT)
 def _from_split(S, N):
     """The interior of N (natural padded) = S (column-split)."""
     h = N.shape[0] - 2
@@ -85,6 +70,13 @@ def _from_split(S, N):
             dst[2 * k + 1] = s0[k + 1]
         for k in range(n1):
             dst[2 * k + 2] = s1[k + 1]
+
+
+def to_natural(S: np.ndarray, hp: int, wp: int) -> np.ndarray:
+    """A new (hp, wp) natural padded array (zero padding) holding the column-split S."""
+    N = np.zeros((hp, wp), dtype=S.dtype)
+    _from_split(S, N)
+    return N
 
 
 @nb.njit(**_JIT)
@@ -146,16 +138,18 @@ def _level_dims(h, w, coarsest):
 def _alloc_hierarchy(h, w, coarsest):
     """Zeroed float32 column-split arrays of every level for a fine level of (h, w)
     pixels, carved from one block: typed lists (fine first) of CX, CY, D, DG, INVD, X,
-    B, and the natural widths. One block of several MB gets transparent huge pages
+    B, and the natural widths. The fine CX, CY, D slots are placeholders that each
+    solve replaces by the system's own arrays. One block of several MB gets transparent huge pages
     (numpy advises them above 4 MB); separate arrays of about 1 MB each do not, and
     the solver's passes then miss the TLB."""
     hs, wd = _level_dims(h, w, coarsest)
     shapes = [(int(hs[l]) + 2, 2, (int(wd[l]) + 1) // 2 + 2) for l in range(len(hs))]
     pool = _Pool(np.float32, 7 * sum(int(np.prod(sh)) for sh in shapes))
     lists = [List() for _ in range(7)]
-    for sh in shapes:
-        for lst in lists:
-            lst.append(pool.take(sh))
+    for l, sh in enumerate(shapes):
+        for t, lst in enumerate(lists):
+            # the fine CX, CY, D are the system's own arrays (set by each solve)
+            lst.append(pool.take((1, 2, 1) if l == 0 and t < 3 else sh))
     return (*lists, wd)
 
 
@@ -578,12 +572,11 @@ def _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, w
 
 
 @nb.njit(**_JIT)
-def _solve_in(CXn, CYn, Dn, bn, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, Bs, wd,
-              b, x, q, p, xn):
-    _to_split(CXn, CXs[0])
-    _to_split(CYn, CYs[0])
-    _to_split(Dn, Ds[0])
-    _to_split(bn, b)
+def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, Bs, wd,
+              x, q, p, xn):
+    CXs[0] = CX
+    CYs[0] = CY
+    Ds[0] = D
     Lc = _fill_hierarchy(escale, CXs, CYs, Ds, DGs, IVs, wd)
     x[:, :, :] = 0.0
     p[:, :, :] = 0.0
@@ -602,21 +595,21 @@ class Workspace:
         self.key = (hp, wp, coarsest)
         self.levels = _alloc_hierarchy(hp - 2, wp - 2, coarsest)
         split = split_shape(hp, wp)
+        self.split = split
         n = int(np.prod(split))
-        f64 = _Pool(np.float64, 2 * n + hp * wp)
-        self.b, self.x, self.xn = f64.take(split), f64.take(split), f64.take((hp, wp))
+        f64 = _Pool(np.float64, n + hp * wp)
+        self.x, self.xn = f64.take(split), f64.take((hp, wp))
         f32 = _Pool(np.float32, 2 * n)
         self.q, self.p = f32.take(split), f32.take(split)
 
 
-def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace=None):
+def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace):
     """Build the hierarchy and run the preconditioned CG in ``workspace`` (a
-    :class:`Workspace` of this shape; a new one if None). CX, CY, D: padded (natural
-    layout) float32; b: padded float64. Returns (r padded float64, a view into the
-    workspace; iterations; levels)."""
-    ws = workspace if workspace is not None else Workspace(CX.shape, coarsest)
-    if ws.key != (CX.shape[0], CX.shape[1], coarsest):
+    :class:`Workspace` of the padded natural shape (hp, wp)). CX, CY, D: column-split
+    float32 (:func:`split_shape` of (hp, wp)); b: column-split float64. Returns (r, the
+    padded natural float64 correction, a view into the workspace; iterations; levels)."""
+    ws = workspace
+    if ws.split != CX.shape or ws.key[2] != coarsest:
         raise ValueError(f"workspace {ws.key} does not fit {CX.shape} / coarsest {coarsest}")
-    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.b, ws.x, ws.q,
-                           ws.p, ws.xn)
+    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.x, ws.q, ws.p, ws.xn)
     return ws.xn, it, levels

@@ -95,9 +95,10 @@ def _buffers(H: int, W: int, coarsest: int):
     """This thread's (system arrays, solver workspace) for (H, W), made on first use."""
     held = getattr(_local, "held", None)
     if held is None or held[0] != (H, W, coarsest):
-        arrays = dict(f=np.empty((H, W)), cx_p=np.zeros((H + 2, W + 2), dtype=np.float32),
-                      cy_p=np.zeros((H + 2, W + 2), dtype=np.float32),
-                      d_p=np.zeros((H + 2, W + 2), dtype=np.float32), b_p=np.zeros((H + 2, W + 2)))
+        split = _multigrid.split_shape(H + 2, W + 2)
+        arrays = dict(f=np.empty((H, W)), cx_s=np.zeros(split, dtype=np.float32),
+                      cy_s=np.zeros(split, dtype=np.float32), d_s=np.zeros(split, dtype=np.float32),
+                      b_s=np.zeros(split))
         held = _local.held = ((H, W, coarsest), arrays, _multigrid.Workspace((H + 2, W + 2), coarsest))
     return held[1], held[2]
 
@@ -106,16 +107,17 @@ def _buffers(H: int, W: int, coarsest: int):
 class PoissonSystem:
     """The assembled problem of :func:`poisson_align`: (L_c + diag(d)) r = b for the log correction r.
 
-    Every map is padded by one pixel on each side (the solver's layout); the ``cx``,
-    ``cy``, ``d``, ``b`` properties are the (H, W) views of the interior.
+    The weights and the right-hand side are kept in the multigrid solver's column-split
+    layout (``_multigrid``: padded by one pixel, even and odd columns apart); the ``cx``,
+    ``cy``, ``d``, ``b`` properties give them as (H, W) arrays (new copies).
 
     Attributes
     ----------
     f : (H, W) float64 log of the globally aligned depth (0 outside ``valid``).
-    cx_p : (H + 2, W + 2) float32 weight of the edge (i, j)-(i, j+1) (0 on the last column).
-    cy_p : (H + 2, W + 2) float32 weight of the edge (i, j)-(i+1, j) (0 on the last row).
-    d_p : (H + 2, W + 2) float32 diagonal data + eps term.
-    b_p : (H + 2, W + 2) float64 right-hand side.
+    cx_s : column-split float32 weight of the edge (i, j)-(i, j+1) (0 on the last column).
+    cy_s : column-split float32 weight of the edge (i, j)-(i+1, j) (0 on the last row).
+    d_s : column-split float32 diagonal data + eps term.
+    b_s : column-split float64 right-hand side.
     valid : (H, W) bool pixels solved for.
     alpha, beta : the global fit, depth space (S ~ alpha * D_r + beta).
     n_points : anchors used.
@@ -128,40 +130,44 @@ class PoissonSystem:
     """
 
     f: np.ndarray
-    cx_p: np.ndarray
-    cy_p: np.ndarray
-    d_p: np.ndarray
-    b_p: np.ndarray
+    cx_s: np.ndarray
+    cy_s: np.ndarray
+    d_s: np.ndarray
+    b_s: np.ndarray
     valid: np.ndarray
     alpha: float
     beta: float
     n_points: int
     max_residual: float = math.inf
 
+    def _natural(self, s: np.ndarray) -> np.ndarray:
+        H, W = self.valid.shape
+        return _multigrid.to_natural(s, H + 2, W + 2)[1:-1, 1:-1]
+
     @property
     def cx(self) -> np.ndarray:
-        return self.cx_p[1:-1, 1:-1]
+        return self._natural(self.cx_s)
 
     @property
     def cy(self) -> np.ndarray:
-        return self.cy_p[1:-1, 1:-1]
+        return self._natural(self.cy_s)
 
     @property
     def d(self) -> np.ndarray:
-        return self.d_p[1:-1, 1:-1]
+        return self._natural(self.d_s)
 
     @property
     def b(self) -> np.ndarray:
-        return self.b_p[1:-1, 1:-1]
+        return self._natural(self.b_s)
 
 
 @nb.njit(**_JIT)
 def _assemble(vm, rel, a, b, floor, c, conf, has_conf, eps, F, CX, CY, D):
     """F = log(max(a * rel + b, floor)) + c on ``vm`` and 0 elsewhere (the log prior, in one
-    pass: numpy's float64 log alone took 3 ms per 480x640 view); padded edge weights CX, CY
-    (c_pq = (c_p + c_q) / 2 between valid 4-neighbours), D = eps on valid pixels. Every
-    interior entry is written except CX's last column and CY's last row, which (with the
-    padding) must be zero. Row loops without branches on the edges, so that they vectorise."""
+    pass: numpy's float64 log alone took 3 ms per 480x640 view); column-split edge weights
+    CX, CY (c_pq = (c_p + c_q) / 2 between valid 4-neighbours), D = eps on valid pixels.
+    Every interior entry is written except CX's last column and CY's last row, which (with
+    the padding) must be zero."""
     H, W = vm.shape
     for i in range(H):
         v = vm[i]
@@ -169,33 +175,40 @@ def _assemble(vm, rel, a, b, floor, c, conf, has_conf, eps, F, CX, CY, D):
         f = F[i]
         for j in range(W):
             f[j] = math.log(max(a * r[j] + b, floor)) + c if v[j] else 0.0
-        d = D[i + 1]
-        for j in range(W):
-            d[j + 1] = eps * v[j]
-        cx = CX[i + 1]
-        if has_conf:
-            cr = conf[i]
-            for j in range(W - 1):
-                cx[j + 1] = 0.5 * (cr[j] + cr[j + 1]) * (v[j] & v[j + 1])
-        else:
-            for j in range(W - 1):
-                cx[j + 1] = np.float32(v[j] & v[j + 1])
-        if i + 1 < H:
-            vn = vm[i + 1]
-            cy = CY[i + 1]
+        for h in range(2):  # columns j = 2 k + h sit at [i + 1, h, k + 1]
+            n = (W + 1 - h) // 2
+            ne = (W - h) // 2  # those with a right neighbour
+            d = D[i + 1, h]
+            for k in range(n):
+                d[k + 1] = eps * v[2 * k + h]
+            cx = CX[i + 1, h]
             if has_conf:
                 cr = conf[i]
-                cn = conf[i + 1]
-                for j in range(W):
-                    cy[j + 1] = 0.5 * (cr[j] + cn[j]) * (v[j] & vn[j])
+                for k in range(ne):
+                    j = 2 * k + h
+                    cx[k + 1] = 0.5 * (cr[j] + cr[j + 1]) * (v[j] & v[j + 1])
             else:
-                for j in range(W):
-                    cy[j + 1] = np.float32(v[j] & vn[j])
+                for k in range(ne):
+                    j = 2 * k + h
+                    cx[k + 1] = np.float32(v[j] & v[j + 1])
+            if i + 1 < H:
+                vn = vm[i + 1]
+                cy = CY[i + 1, h]
+                if has_conf:
+                    cr = conf[i]
+                    cn = conf[i + 1]
+                    for k in range(n):
+                        j = 2 * k + h
+                        cy[k + 1] = 0.5 * (cr[j] + cn[j]) * (v[j] & vn[j])
+                else:
+                    for k in range(n):
+                        j = 2 * k + h
+                        cy[k + 1] = np.float32(v[j] & vn[j])
 
 
 @nb.njit(**_JIT)
-def _scatter_anchors(D, Bp, vm, ys, xs, wa, res, oy, ox):
-    """Adds lam w_i over each anchor's footprint to D and lam w_i res_i to Bp (padded)."""
+def _scatter_anchors(D, Bs, vm, ys, xs, wa, res, oy, ox):
+    """Adds lam w_i over each anchor's footprint to D and lam w_i res_i to Bs (column-split)."""
     H, W = vm.shape
     for a in range(len(ys)):
         for t in range(len(oy)):
@@ -203,8 +216,8 @@ def _scatter_anchors(D, Bp, vm, ys, xs, wa, res, oy, ox):
             j = xs[a] + ox[t]
             if i < 0 or i >= H or j < 0 or j >= W or not vm[i, j]:
                 continue
-            D[i + 1, j + 1] += wa[a]
-            Bp[i + 1, j + 1] += wa[a] * res[a]
+            D[i + 1, j & 1, (j >> 1) + 1] += wa[a]
+            Bs[i + 1, j & 1, (j >> 1) + 1] += wa[a] * res[a]
 
 
 @nb.njit(**_JIT)
@@ -242,7 +255,7 @@ def poisson_system(
 ) -> PoissonSystem:
     """Assemble the Poisson problem of :func:`poisson_align` (same parameters).
 
-    ``_arrays`` (private): preallocated f, cx_p, cy_p, d_p, b_p to assemble into.
+    ``_arrays`` (private): preallocated f, cx_s, cy_s, d_s, b_s to assemble into.
 
     Returns
     -------
@@ -296,27 +309,26 @@ def poisson_system(
 
     # Weights are stored in float32 (the multigrid works on them directly); the system
     # both solvers solve is the one with these rounded weights (relative change < 6e-8).
+    split = _multigrid.split_shape(H + 2, W + 2)
     if _arrays is None:
         f = np.empty((H, W))
-        cx_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-        cy_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-        d_p = np.zeros((H + 2, W + 2), dtype=np.float32)
-        b_p = np.zeros((H + 2, W + 2))
+        cx_s, cy_s, d_s = (np.zeros(split, dtype=np.float32) for _ in range(3))
+        b_s = np.zeros(split)
     else:
-        f, cx_p, cy_p, d_p, b_p = (_arrays[k] for k in ("f", "cx_p", "cy_p", "d_p", "b_p"))
-        # _assemble rewrites every interior entry of cx_p, cy_p and d_p that can be
-        # non-zero (the last column of cx_p, the last row of cy_p and the padding are
-        # never written); the anchors only add to b_p
-        b_p.fill(0)
+        f, cx_s, cy_s, d_s, b_s = (_arrays[k] for k in ("f", "cx_s", "cy_s", "d_s", "b_s"))
+        # _assemble rewrites every interior entry of cx_s, cy_s and d_s that can be
+        # non-zero (the last column of cx, the last row of cy and the padding are never
+        # written); the anchors only add to b_s
+        b_s.fill(0)
     # f = log(max(gain * D_r + shift, floor)) + offset; without the global fit floor is 0,
     # as vm holds only pixels with D_r > 0
     gain, shift, offset = (float(alpha), float(beta), 0.0) if global_fit else (1.0, 0.0, logscale)
-    _assemble(vm, relative_depth, gain, shift, float(floor), offset, conf, has_conf, float(eps), f, cx_p, cy_p, d_p)
+    _assemble(vm, relative_depth, gain, shift, float(floor), offset, conf, has_conf, float(eps), f, cx_s, cy_s, d_s)
     res = np.log(s_pts) - f[ys, xs]  # log residuals at the anchors
     oy, ox = _footprint(anchor_radius) if anchor_radius > 0 else (np.zeros(1, np.int64),) * 2
-    _scatter_anchors(d_p, b_p, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
+    _scatter_anchors(d_s, b_s, vm, ys.astype(np.int64), xs.astype(np.int64), lam * w_pts, res,
                      oy, ox)
-    return PoissonSystem(f=f, cx_p=cx_p, cy_p=cy_p, d_p=d_p, b_p=b_p, valid=vm, alpha=float(alpha),
+    return PoissonSystem(f=f, cx_s=cx_s, cy_s=cy_s, d_s=d_s, b_s=b_s, valid=vm, alpha=float(alpha),
                          beta=float(beta), n_points=n, max_residual=float(np.abs(res).max()))
 
 
@@ -362,12 +374,13 @@ def solve_poisson_system(
         r_p[1:-1, 1:-1] = _solve_direct(system.cx, system.cy, system.d, system.b, vm)
         info = dict(solver="direct", iterations=0, levels=1)
     elif solver == "multigrid":
-        cx_p, cy_p, d_p, b_p = system.cx_p, system.cy_p, system.d_p, system.b_p
+        ws = _workspace if _workspace is not None else _multigrid.Workspace((H + 2, W + 2), int(coarsest))
         # b scales with the anchor weights while the error of the far field does not:
         # tighten the tolerance by the heaviest anchor so heavy weights keep the accuracy
-        rtol_eff = float(rtol) / max(1.0, float(d_p.max()))
-        r_p, it, levels = _multigrid.solve(cx_p, cy_p, d_p, b_p, np.float32(edge_scale), int(coarsest),
-                                           rtol_eff, int(maxiter), _workspace)
+        rtol_eff = float(rtol) / max(1.0, float(system.d_s.max()))
+        r_p, it, levels = _multigrid.solve(system.cx_s, system.cy_s, system.d_s, system.b_s,
+                                           np.float32(edge_scale), int(coarsest), rtol_eff,
+                                           int(maxiter), ws)
         if it >= maxiter:
             logger.warning("poisson multigrid: no convergence to rtol %.1e in %d iterations",
                            rtol, maxiter)
