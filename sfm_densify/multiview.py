@@ -402,40 +402,59 @@ def _warp_products(depth, xv, yv, M, e, src, ref, out):
     x = M @ X + e (M = K_s R, e = K_s t), which along a row is d * (M[:, 0] xv + a) + e
     with a per-row ``a``; bilinear sampling at x - 0.5 (COLMAP pixel centres). ``out`` is
     (h, w, 4): the channels the box filter takes.
+
+    Each row is two loops: the projections, branch-free arithmetic that vectorises,
+    then the bilinear samples (1.6x faster than one loop; the same values).
     """
     h, w = depth.shape
     hs, ws = src.shape
     umax = ws - 1.001
     vmax = hs - 1.001
+    m00, m01, m02 = M[0, 0], M[0, 1], M[0, 2]
+    m10, m11, m12 = M[1, 0], M[1, 1], M[1, 2]
+    m20, m21, m22 = M[2, 0], M[2, 1], M[2, 2]
+    e0, e1, e2 = e[0], e[1], e[2]
     for i in nb.prange(h):
+        U = np.empty(w)
+        V = np.empty(w)
+        inside = np.empty(w, np.bool_)
         y = yv[i]
-        au = M[0, 1] * y + M[0, 2]
-        av = M[1, 1] * y + M[1, 2]
-        az = M[2, 1] * y + M[2, 2]
+        au = m01 * y + m02
+        av = m11 * y + m12
+        az = m21 * y + m22
+        drow = depth[i]
         for j in range(w):
-            d = depth[i, j]
+            d = np.float64(drow[j])
+            x = xv[j]
+            z = d * (m20 * x + az) + e2
+            front = z > 1e-9
+            iz = 1.0 / (z if front else 1.0)
+            u = (d * (m00 * x + au) + e0) * iz - 0.5
+            v = (d * (m10 * x + av) + e1) * iz - 0.5
+            inside[j] = (d > 0.0) & front & (u >= 0.0) & (v >= 0.0) & (u <= umax) & (v <= vmax)
+            U[j] = u
+            V[j] = v
+        rrow = ref[i]
+        orow = out[i]
+        for j in range(w):
             S = 0.0
             ok = 0.0
-            if d > 0.0:
-                x = xv[j]
-                z = d * (M[2, 0] * x + az) + e[2]
-                if z > 1e-9:
-                    iz = 1.0 / z
-                    u = (d * (M[0, 0] * x + au) + e[0]) * iz - 0.5
-                    v = (d * (M[1, 0] * x + av) + e[1]) * iz - 0.5
-                    if u >= 0.0 and v >= 0.0 and u <= umax and v <= vmax:
-                        u0 = int(u)
-                        v0 = int(v)
-                        a = u - u0
-                        b = v - v0
-                        top = src[v0, u0] + a * (src[v0, u0 + 1] - src[v0, u0])
-                        bottom = src[v0 + 1, u0] + a * (src[v0 + 1, u0 + 1] - src[v0 + 1, u0])
-                        S = top + b * (bottom - top)
-                        ok = 1.0
-            out[i, j, 0] = S
-            out[i, j, 1] = S * S
-            out[i, j, 2] = S * ref[i, j]
-            out[i, j, 3] = ok
+            if inside[j]:
+                u0 = int(U[j])
+                v0 = int(V[j])
+                a = U[j] - u0
+                b = V[j] - v0
+                r0 = src[v0]
+                r1 = src[v0 + 1]
+                top = r0[u0] + a * (r0[u0 + 1] - r0[u0])
+                bottom = r1[u0] + a * (r1[u0 + 1] - r1[u0])
+                S = top + b * (bottom - top)
+                ok = 1.0
+            o = orow[j]
+            o[0] = S
+            o[1] = S * S
+            o[2] = S * rrow[j]
+            o[3] = ok
 
 
 @nb.njit(parallel=True, **_JIT)
@@ -450,7 +469,7 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
     out_ncc : the matching mean NCC (0 without evidence).
 
     float32 arithmetic, one source's row at a time in a loop without branches (so that
-    it vectorises), then the best ``best_k`` per pixel.
+    it vectorises), then the best ``best_k`` per pixel (branch-free for the default 2).
     """
     n_src = sums.shape[0]
     h, w = mean_r.shape
@@ -474,7 +493,7 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
                 cov = row[j, 2] * inv - ms * mr[j]
                 ncc = cov / np.sqrt(max(vs, tiny) * max(vr[j], tiny))
                 v = one - min(one, max(-one, ncc))
-                cs[j] = v if (vm >= min_valid and vs > tiny) else none
+                cs[j] = v if ((vm >= min_valid) & (vs > tiny)) else none  # & (not and): no branch
         oc = out_cost[i]
         on = out_ncc[i]
         tx = textured[i]
@@ -490,16 +509,26 @@ def _cost(mean_r, var_r, sums, best_k, min_valid, min_var, border, few_penalty, 
                 oc[j] = one
                 on[j] = 0.0
                 continue
-            for t in range(k):
-                top[t] = none
-            for s in range(n_src):  # insertion into the k lowest
-                v = c[s, j]
-                if v < top[k - 1]:
-                    b = k - 1
-                    while b > 0 and top[b - 1] > v:
-                        top[b] = top[b - 1]
-                        b -= 1
-                    top[b] = v
+            if k == 2:  # the two lowest (below none), branch-free
+                m1 = none
+                m2 = none
+                for s in range(n_src):
+                    v = c[s, j]
+                    m2 = min(m2, max(m1, v))
+                    m1 = min(m1, v)
+                top[0] = m1
+                top[1] = m2
+            else:
+                for t in range(k):
+                    top[t] = none
+                for s in range(n_src):  # insertion into the k lowest
+                    v = c[s, j]
+                    if v < top[k - 1]:
+                        b = k - 1
+                        while b > 0 and top[b - 1] > v:
+                            top[b] = top[b - 1]
+                            b -= 1
+                        top[b] = v
             n_ok = 0  # sources (of the best k) that see the window
             acc = np.float32(0.0)
             while n_ok < k and top[n_ok] < none:
