@@ -123,34 +123,69 @@ def _coarsen(CX, CY, D, CXc, CYc, Dc, escale, hc, wc):
             CYc[I, a, k] = cy * escale
 
 
-@nb.njit(**_JIT)
 def _level_dims(h, w, coarsest):
-    """Natural (h, w) of every level, fine first."""
+    """Natural (h, w) of every level, fine first (int64 arrays)."""
     hs = [h]
     ws = [w]
     while not (h * w <= coarsest or (h == 1 and w == 1)):
         h, w = (h + 1) // 2, (w + 1) // 2
         hs.append(h)
         ws.append(w)
-    return np.array(hs), np.array(ws)
+    return np.array(hs, dtype=np.int64), np.array(ws, dtype=np.int64)
+
+
+@nb.njit(**_JIT)
+def _take(pool, pos, shape):
+    """A view of ``shape`` into ``pool`` at ``pos``; the next 16-float (64-byte) aligned
+    position."""
+    n = shape[0] * shape[1] * shape[2]
+    return pool[pos:pos + n].reshape(shape), pos + n + (-n) % 16
+
+
+@nb.njit(**_JIT)
+def _carve_levels(pool, start, hs, wd):
+    """Typed lists (fine first) of CX, CY, D, DG, INVD, X, B: column-split views into
+    ``pool`` from index ``start``. The fine CX, CY, D are (1, 2, 1) placeholders (each
+    solve puts the system's own arrays there). Built in compiled code: typed lists made
+    from the interpreter compile numba's list code afresh in every process (0.3 s)."""
+    CXs = List()
+    CYs = List()
+    Ds = List()
+    DGs = List()
+    IVs = List()
+    Xs = List()
+    Bs = List()
+    pos = start
+    for l in range(len(hs)):
+        sh = (hs[l] + 2, 2, (wd[l] + 1) // 2 + 2)
+        fine = (1, 2, 1) if l == 0 else sh
+        a, pos = _take(pool, pos, fine)
+        CXs.append(a)
+        a, pos = _take(pool, pos, fine)
+        CYs.append(a)
+        a, pos = _take(pool, pos, fine)
+        Ds.append(a)
+        a, pos = _take(pool, pos, sh)
+        DGs.append(a)
+        a, pos = _take(pool, pos, sh)
+        IVs.append(a)
+        a, pos = _take(pool, pos, sh)
+        Xs.append(a)
+        a, pos = _take(pool, pos, sh)
+        Bs.append(a)
+    return CXs, CYs, Ds, DGs, IVs, Xs, Bs
 
 
 def _alloc_hierarchy(h, w, coarsest):
     """Zeroed float32 column-split arrays of every level for a fine level of (h, w)
-    pixels, carved from one block: typed lists (fine first) of CX, CY, D, DG, INVD, X,
-    B, and the natural widths. The fine CX, CY, D slots are placeholders that each
-    solve replaces by the system's own arrays. One block of several MB gets transparent huge pages
-    (numpy advises them above 4 MB); separate arrays of about 1 MB each do not, and
-    the solver's passes then miss the TLB."""
+    pixels, carved from one block (:func:`_carve_levels`), and the natural widths. One
+    block of several MB gets transparent huge pages (numpy advises them above 4 MB);
+    separate arrays of about 1 MB each do not, and the solver's passes then miss the
+    TLB."""
     hs, wd = _level_dims(h, w, coarsest)
-    shapes = [(int(hs[l]) + 2, 2, (int(wd[l]) + 1) // 2 + 2) for l in range(len(hs))]
-    pool = _Pool(np.float32, 7 * sum(int(np.prod(sh)) for sh in shapes))
-    lists = [List() for _ in range(7)]
-    for l, sh in enumerate(shapes):
-        for t, lst in enumerate(lists):
-            # the fine CX, CY, D are the system's own arrays (set by each solve)
-            lst.append(pool.take((1, 2, 1) if l == 0 and t < 3 else sh))
-    return (*lists, wd)
+    n = sum(7 * ((int(hs[l]) + 2) * 2 * ((int(wd[l]) + 1) // 2 + 2) + 16) for l in range(len(hs)))
+    pool = _Pool(np.float32, n)
+    return (*_carve_levels(pool.buf, pool.pos, hs, wd), wd)
 
 
 class _Pool:
