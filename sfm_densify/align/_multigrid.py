@@ -616,7 +616,8 @@ def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, B
     x[:, :, :] = 0.0
     p[:, :, :] = 0.0
     it = _pcg(x, b, CXs[0], CYs[0], Ds[0], CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, wd)
-    _from_split(x, xn)
+    if xn.size:
+        _from_split(x, xn)
     return it, len(Xs)
 
 
@@ -638,13 +639,15 @@ class Workspace:
         self.q, self.p = f32.take(split), f32.take(split)
 
 
-def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace):
+def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace, natural=True):
     """Build the hierarchy and run the preconditioned CG in ``workspace`` (a
     :class:`Workspace` of the padded natural shape (hp, wp)). CX, CY, D: column-split
-    float32 (:func:`split_shape` of (hp, wp)); b: column-split float64. Returns (r, the
-    padded natural float64 correction, a view into the workspace; iterations; levels)."""
+    float32 (:func:`split_shape` of (hp, wp)); b: column-split float64. Returns (r, a
+    view into the workspace: the padded natural float64 correction, or with ``natural``
+    False the column-split one; iterations; levels)."""
     ws = workspace
     if ws.split != CX.shape or ws.key[2] != coarsest:
         raise ValueError(f"workspace {ws.key} does not fit {CX.shape} / coarsest {coarsest}")
-    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.x, ws.q, ws.p, ws.xn)
-    return ws.xn, it, levels
+    xn = ws.xn if natural else ws.xn[:0]
+    it, levels = _solve_in(CX, CY, D, b, escale, rtol, maxiter, *ws.levels, ws.x, ws.q, ws.p, xn)
+    return (ws.xn if natural else ws.x), it, levels

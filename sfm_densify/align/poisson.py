@@ -221,16 +221,26 @@ def _scatter_anchors(D, Bs, vm, ys, xs, wa, res, oy, ox):
 
 
 @nb.njit(**_JIT)
-def _log_result(F, Xp, vm, out):
-    """out = float32(F + r) on valid pixels, -inf elsewhere (exp gives 0 there)."""
+def _log_result(F, Xs, vm, out, solved):
+    """out = float32(F + r) on valid pixels, -inf elsewhere (exp gives 0 there); r from
+    the column-split Xs, or 0 without ``solved``."""
     H, W = F.shape
     for i in range(H):
         f = F[i]
-        x = Xp[i + 1]
         v = vm[i]
         o = out[i]
-        for j in range(W):
-            o[j] = f[j] + x[j + 1] if v[j] else -np.inf
+        if solved:
+            x0 = Xs[i + 1, 0]
+            x1 = Xs[i + 1, 1]
+            for k in range((W + 1) // 2):
+                j = 2 * k
+                o[j] = f[j] + x0[k + 1] if v[j] else -np.inf
+            for k in range(W // 2):
+                j = 2 * k + 1
+                o[j] = f[j] + x1[k + 1] if v[j] else -np.inf
+        else:
+            for j in range(W):
+                o[j] = f[j] if v[j] else -np.inf
 
 
 def _footprint(radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -341,6 +351,7 @@ def solve_poisson_system(
     coarsest: int = 100,
     edge_scale: float = 0.5,
     _workspace: Optional[_multigrid.Workspace] = None,
+    _natural: bool = True,
 ) -> tuple[np.ndarray, dict]:
     """Solve (L_c + diag(d)) r = b of :func:`poisson_system` for the log correction r.
 
@@ -360,6 +371,7 @@ def solve_poisson_system(
     edge_scale : float
         Scale of the coarse-level edge weights (0.5: see ``_coarsen``).
     _workspace : private; the solver's buffers (then ``r_p`` is a view into them).
+    _natural : private; False: the multigrid returns r in its column-split layout.
 
     Returns
     -------
@@ -379,12 +391,13 @@ def solve_poisson_system(
         # tighten the tolerance by the heaviest anchor so heavy weights keep the accuracy
         rtol_eff = float(rtol) / max(1.0, float(system.d_s.max()))
         r_p, it, levels = _multigrid.solve(system.cx_s, system.cy_s, system.d_s, system.b_s,
-                                           np.float32(edge_scale), int(coarsest), rtol_eff,
-                                           int(maxiter), ws)
+                                           np.float32(edge_scale), int(coarsest), rtol_eff, int(maxiter), ws,
+                                           natural=_natural)
         if it >= maxiter:
             logger.warning("poisson multigrid: no convergence to rtol %.1e in %d iterations",
                            rtol, maxiter)
-        r_p[1:-1, 1:-1][~vm] = 0.0
+        if _natural:  # (the solver leaves invalid pixels at 0 already; kept as a guarantee)
+            r_p[1:-1, 1:-1][~vm] = 0.0
         info = dict(solver="multigrid", iterations=int(it), levels=int(levels))
     else:
         raise ValueError(f"solver must be 'multigrid' or 'direct', got {solver!r}")
@@ -522,22 +535,26 @@ def poisson_align(
     t1 = time.perf_counter()
     vm, f = system.valid, system.f
     H, W = f.shape
+    r_s = np.zeros((1, 2, 1))  # the column-split correction, where one is solved for
     if system.n_points == 1 and anchor_radius <= 0 and global_fit:
-        r_p = np.zeros((H + 2, W + 2))
         info = dict(solver="none (one point: scale-only fit)", iterations=0, levels=0,
                     seconds=0.0)
     elif solver == "multigrid" and system.max_residual <= skip_below:
         # |r| <= max_residual everywhere: the global fit already passes through the points
         # (a prior interpolated from them, as the embedded one is); the direct solver, the
         # reference, always solves
-        r_p = np.zeros((H + 2, W + 2))
         info = dict(solver=f"none (anchors within {skip_below:g} of the global fit)", iterations=0,
                     levels=0, seconds=0.0)
+    elif solver == "multigrid":
+        r_s, info = solve_poisson_system(system, solver=solver, rtol=rtol, _workspace=workspace,
+                                         _natural=False, **solver_options)
     else:
-        r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, _workspace=workspace,
-                                         **solver_options)
+        r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, **solver_options)
+        r_s = np.zeros(_multigrid.split_shape(H + 2, W + 2))  # even, odd columns apart
+        r_s[1:-1, 0, 1:(W + 1) // 2 + 1] = r_p[1:-1, 1:-1:2]
+        r_s[1:-1, 1, 1:W // 2 + 1] = r_p[1:-1, 2:-1:2]
     out = np.empty((H, W), dtype=np.float32)
-    _log_result(f, r_p, vm, out)
+    _log_result(f, r_s, vm, out, r_s.shape[0] > 1)
     np.exp(out, out=out)
     if return_info:
         info = dict(info, alpha=system.alpha, beta=system.beta,
