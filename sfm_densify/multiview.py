@@ -392,69 +392,160 @@ def _upsample_ratio(ratio_lo, grey_lo, grey_hi, base_hi, out):
 # ---------------------------------------------------------------------------- search
 
 
-@nb.njit(parallel=True, **_JIT)
-def _warp_products(depth, xv, yv, M, e, src, ref, out):
-    """Sample ``src`` at the projection of every pixel of ``depth``; out[..., 0..3] = the
-    sample S, S * S, S * ref and the validity (1 inside the source and in front of it).
+@nb.njit(**_JIT)
+def _warp_row(drow, y, xv, M, e, src, hs, ws, rrow, U, V, inside, prow):
+    """One row of products: sample ``src`` (its top-left (hs, ws) part) at the projection
+    of every pixel of the depth row ``drow``; prow[j, 0..3] = the sample S, S * S,
+    S * ref and the validity (1 inside the source and in front of it).
 
-    Pixel (i, j) has its centre at (xv[j], yv[i]) = ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy)
-    on the normalised image plane; its 3D point d * (xv, yv, 1) maps to the source by
+    Pixel (i, j) has its centre at (xv[j], y) = ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy)
+    on the normalised image plane; its 3D point d * (xv, y, 1) maps to the source by
     x = M @ X + e (M = K_s R, e = K_s t), which along a row is d * (M[:, 0] xv + a) + e
-    with a per-row ``a``; bilinear sampling at x - 0.5 (COLMAP pixel centres). ``out`` is
-    (h, w, 4): the channels the box filter takes.
-
-    Each row is two loops: the projections, branch-free arithmetic that vectorises,
-    then the bilinear samples (1.6x faster than one loop; the same values).
+    with a per-row ``a``; bilinear sampling at x - 0.5 (COLMAP pixel centres). Two
+    loops: the projections, branch-free arithmetic that vectorises, then the samples.
     """
-    h, w = depth.shape
-    hs, ws = src.shape
+    w = drow.shape[0]
     umax = ws - 1.001
     vmax = hs - 1.001
-    m00, m01, m02 = M[0, 0], M[0, 1], M[0, 2]
-    m10, m11, m12 = M[1, 0], M[1, 1], M[1, 2]
-    m20, m21, m22 = M[2, 0], M[2, 1], M[2, 2]
+    au = M[0, 1] * y + M[0, 2]
+    av = M[1, 1] * y + M[1, 2]
+    az = M[2, 1] * y + M[2, 2]
+    m00, m10, m20 = M[0, 0], M[1, 0], M[2, 0]
     e0, e1, e2 = e[0], e[1], e[2]
-    for i in nb.prange(h):
+    for j in range(w):
+        d = np.float64(drow[j])
+        x = xv[j]
+        z = d * (m20 * x + az) + e2
+        front = z > 1e-9
+        iz = 1.0 / (z if front else 1.0)
+        u = (d * (m00 * x + au) + e0) * iz - 0.5
+        v = (d * (m10 * x + av) + e1) * iz - 0.5
+        inside[j] = (d > 0.0) & front & (u >= 0.0) & (v >= 0.0) & (u <= umax) & (v <= vmax)
+        U[j] = u
+        V[j] = v
+    for j in range(w):
+        S = 0.0
+        ok = 0.0
+        if inside[j]:
+            u0 = int(U[j])
+            v0 = int(V[j])
+            a = U[j] - u0
+            b = V[j] - v0
+            r0 = src[v0]
+            r1 = src[v0 + 1]
+            top = r0[u0] + a * (r0[u0 + 1] - r0[u0])
+            bottom = r1[u0] + a * (r1[u0 + 1] - r1[u0])
+            S = top + b * (bottom - top)
+            ok = 1.0
+        o = prow[j]
+        o[0] = S
+        o[1] = S * S
+        o[2] = S * rrow[j]
+        o[3] = ok
+
+
+@nb.njit(**_JIT)
+def _reflect(p, n):
+    """OpenCV's BORDER_REFLECT index (fedcba|abcdefgh|hgfedcb), repeated for short sides."""
+    if n == 1:
+        return 0
+    while p < 0 or p >= n:
+        p = -p - 1 if p < 0 else 2 * n - p - 1
+    return p
+
+
+@nb.njit(**_JIT)
+def _row_sums(pad, k, D):
+    """D[j] = the sum of pad[j .. j + k - 1] in float64 for each of the 4 channels, in
+    OpenCV's order (``RowSum<float, double>``: direct sums for k = 3 and 5, else a
+    running sum per channel; the four channels' running sums advance together)."""
+    w = D.shape[0]
+    if k == 3:
+        for j in range(w):
+            for ch in range(4):
+                D[j, ch] = np.float64(pad[j, ch]) + np.float64(pad[j + 1, ch]) + np.float64(pad[j + 2, ch])
+    elif k == 5:
+        for j in range(w):
+            for ch in range(4):
+                D[j, ch] = (np.float64(pad[j, ch]) + np.float64(pad[j + 1, ch]) + np.float64(pad[j + 2, ch])
+                            + np.float64(pad[j + 3, ch]) + np.float64(pad[j + 4, ch]))
+    else:
+        s0 = s1 = s2 = s3 = 0.0
+        for t in range(k):
+            s0 += np.float64(pad[t, 0])
+            s1 += np.float64(pad[t, 1])
+            s2 += np.float64(pad[t, 2])
+            s3 += np.float64(pad[t, 3])
+        D[0, 0], D[0, 1], D[0, 2], D[0, 3] = s0, s1, s2, s3
+        for j in range(w - 1):
+            a = pad[j + k]
+            b = pad[j]
+            s0 += np.float64(a[0]) - np.float64(b[0])
+            s1 += np.float64(a[1]) - np.float64(b[1])
+            s2 += np.float64(a[2]) - np.float64(b[2])
+            s3 += np.float64(a[3]) - np.float64(b[3])
+            d = D[j + 1]
+            d[0], d[1], d[2], d[3] = s0, s1, s2, s3
+
+
+@nb.njit(parallel=True, **_JIT)
+def _warp_box(depth, xv, yv, Ms, es, srcs, sizes, ref, k, sums):
+    """sums[s] = the k x k window means (BORDER_REFLECT) of source s's products
+    (:func:`_warp_row`), for every source: the warp and ``cv2.boxFilter`` in one pass
+    over the rows, the products never stored whole.
+
+    The window sums follow OpenCV's box filter operation for operation (float64 row
+    sums, a float64 running column sum, the mean rounded to float32), so the means are
+    bit-identical to ``cv2.boxFilter(products, CV_32F, (k, k), normalize=True,
+    borderType=BORDER_REFLECT)`` (checked in the tests). Sources run in parallel, each
+    one's rows in order (the running sum's rounding depends on it), so the result does
+    not depend on the thread count.
+
+    depth : (h, w) float32; xv (w,), yv (h,) normalised pixel centres; Ms (n, 3, 3), es
+    (n, 3) the sources' K_s R and K_s t; srcs (n, Hs, Ws) float32 grey images, source s
+    in its top-left sizes[s] = (hs, ws); ref (h, w) float32; sums (n, h, w, 4) float32.
+    """
+    n = sums.shape[0]
+    h, w = depth.shape
+    r = k // 2
+    scale = 1.0 / (k * k)
+    for s in nb.prange(n):
+        ring = np.empty((k, w, 4))  # row sums of the last k padded rows
+        total = np.zeros((w, 4))
+        pad = np.empty((w + 2 * r, 4), np.float32)  # a row of products, padded by reflection
         U = np.empty(w)
         V = np.empty(w)
         inside = np.empty(w, np.bool_)
-        y = yv[i]
-        au = m01 * y + m02
-        av = m11 * y + m12
-        az = m21 * y + m22
-        drow = depth[i]
-        for j in range(w):
-            d = np.float64(drow[j])
-            x = xv[j]
-            z = d * (m20 * x + az) + e2
-            front = z > 1e-9
-            iz = 1.0 / (z if front else 1.0)
-            u = (d * (m00 * x + au) + e0) * iz - 0.5
-            v = (d * (m10 * x + av) + e1) * iz - 0.5
-            inside[j] = (d > 0.0) & front & (u >= 0.0) & (v >= 0.0) & (u <= umax) & (v <= vmax)
-            U[j] = u
-            V[j] = v
-        rrow = ref[i]
-        orow = out[i]
-        for j in range(w):
-            S = 0.0
-            ok = 0.0
-            if inside[j]:
-                u0 = int(U[j])
-                v0 = int(V[j])
-                a = U[j] - u0
-                b = V[j] - v0
-                r0 = src[v0]
-                r1 = src[v0 + 1]
-                top = r0[u0] + a * (r0[u0 + 1] - r0[u0])
-                bottom = r1[u0] + a * (r1[u0 + 1] - r1[u0])
-                S = top + b * (bottom - top)
-                ok = 1.0
-            o = orow[j]
-            o[0] = S
-            o[1] = S * S
-            o[2] = S * rrow[j]
-            o[3] = ok
+        M = Ms[s]
+        e = es[s]
+        src = srcs[s]
+        hs = sizes[s, 0]
+        ws = sizes[s, 1]
+        out = sums[s]
+        cols = np.empty(2 * r, np.int64)  # the border columns' sources (reflected)
+        for t in range(r):
+            cols[t] = _reflect(t - r, w)
+            cols[r + t] = _reflect(w + t, w)
+        flat_total = total.ravel()
+        for ip in range(h + 2 * r):
+            i = _reflect(ip - r, h)
+            _warp_row(depth[i], yv[i], xv, M, e, src, hs, ws, ref[i], U, V, inside, pad[r:r + w])
+            for t in range(r):
+                pad[t] = pad[r + cols[t]]
+                pad[r + w + t] = pad[r + cols[r + t]]
+            D = ring[ip % k]
+            _row_sums(pad, k, D)
+            d = D.ravel()
+            if ip < k - 1:
+                for q in range(4 * w):
+                    flat_total[q] += d[q]
+                continue
+            sm = ring[(ip + 1) % k].ravel()  # padded row ip - k + 1, the one that leaves the window
+            o = out[ip - (k - 1)].ravel()
+            for q in range(4 * w):
+                s0 = flat_total[q] + d[q]
+                o[q] = s0 * scale
+                flat_total[q] = s0 - sm[q]
 
 
 @nb.njit(parallel=True, **_JIT)
@@ -557,18 +648,26 @@ class _Level:
         self.ref = _resize(ref_grey, (self.h, self.w))
         self._stats: dict[int, tuple] = {}
         self.set_window(window)
-        self.src = []
+        images, Ms, es = [], [], []
         for s, (R, t) in zip(sources, rel_poses):
             Hs, Ws = s.grey.shape
             hs, ws = max(1, int(round(Hs * scale))), max(1, int(round(Ws * scale)))
             Ks = s.K.copy()
             Ks[0] *= ws / Ws
             Ks[1] *= hs / Hs
-            self.src.append((_resize(s.grey, (hs, ws)), (Ks @ R).astype(np.float64), (Ks @ t).astype(np.float64)))
-        n = len(self.src)
+            images.append(_resize(s.grey, (hs, ws)))
+            Ms.append(Ks @ R)
+            es.append(Ks @ t)
+        n = len(images)
+        # the sources (of any sizes) in one array, each in its top-left corner
+        self.src_sizes = np.array([im.shape for im in images], dtype=np.int64).reshape(n, 2)
+        self.src_images = np.zeros((n, *self.src_sizes.max(0)), np.float32) if n else np.zeros((0, 1, 1), np.float32)
+        for s, im in enumerate(images):
+            self.src_images[s, :im.shape[0], :im.shape[1]] = im
+        self.src_M = np.array(Ms, dtype=np.float64).reshape(n, 3, 3)
+        self.src_e = np.array(es, dtype=np.float64).reshape(n, 3)
         self.xv = (np.arange(self.w) + 0.5 - self.cx) / self.fx
         self.yv = (np.arange(self.h) + 0.5 - self.cy) / self.fy
-        self.products = np.zeros((self.h, self.w, 4), np.float32)
         self.sums = np.zeros((n, self.h, self.w, 4), np.float32)
 
     def set_window(self, window: int) -> None:
@@ -586,13 +685,8 @@ class _Level:
 
     def evaluate(self, hyp: np.ndarray, params: MultiViewParams, cost: np.ndarray, ncc: np.ndarray,
                  textured: np.ndarray) -> None:
-        import cv2
-
-        for s, (img, M, e) in enumerate(self.src):
-            _warp_products(hyp, self.xv, self.yv, M, e, img, self.ref, self.products)
-            # window means of the four products in one box-filter call over their channels
-            cv2.boxFilter(self.products, cv2.CV_32F, self.ksize, dst=self.sums[s], normalize=True,
-                          borderType=cv2.BORDER_REFLECT)
+        _warp_box(hyp, self.xv, self.yv, self.src_M, self.src_e,
+                  self.src_images, self.src_sizes, self.ref, self.ksize[0], self.sums)
         _cost(self.mean_r, self.var_r, self.sums, params.best_k, params.min_valid, params.min_texture ** 2,
               self.ksize[0] // 2, params.few_sources_penalty, cost, ncc, textured)
 

@@ -280,3 +280,57 @@ def test_shift_directions_other_than_4_or_8_are_refused():
         MultiViewParams(round_directions=(4, 6))
     with pytest.raises(ValueError, match="4 or 8"):
         MultiViewParams(sfm_directions=2)
+
+
+@pytest.mark.parametrize("k", [3, 5, 7, 9])
+@pytest.mark.parametrize("shape, src_shapes", [((48, 64), [(48, 64), (56, 70), (40, 50)]),
+                                                ((5, 4), [(5, 4), (6, 3)])])
+def test_fused_window_means_equal_opencv_box_filter_of_the_warped_products(k, shape, src_shapes):
+    """The fused warp + window means (one pass, no products map) give OpenCV's box filter
+    bit for bit, for sources of other sizes and windows wider than the image; and the
+    warped samples are the bilinear samples of the source at the projected pixels."""
+    import cv2
+
+    from sfm_densify.multiview import _warp_box
+
+    rng = np.random.default_rng(k)
+    h, w = shape
+    ref = (rng.random((h, w)) * 200).astype(np.float32)
+    srcs = [cv2.GaussianBlur((rng.random(s) * 200).astype(np.float32), (0, 0), 1.0) for s in src_shapes]
+    depth = (2 + rng.random((h, w))).astype(np.float32)
+    depth[rng.random((h, w)) < 0.1] = 0
+    f = 60.0
+    xv = (np.arange(w) + 0.5 - w / 2) / f
+    yv = (np.arange(h) + 0.5 - h / 2) / f
+    Ms, es = [], []
+    for n, s in enumerate(src_shapes):
+        K = np.array([[f, 0, s[1] / 2], [0, f, s[0] / 2], [0, 0, 1]])
+        th = 0.03 * (n + 1)
+        R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+        Ms.append(K @ R)
+        es.append(K @ np.array([0.05 * (n - 1), 0.01, 0.02]))
+    sizes = np.array(src_shapes, dtype=np.int64)
+    stack = np.zeros((len(srcs), *sizes.max(0)), np.float32)
+    for n, im in enumerate(srcs):
+        stack[n, :im.shape[0], :im.shape[1]] = im
+    args = (depth, xv, yv, np.array(Ms), np.array(es), stack, sizes, ref)
+    products = np.zeros((len(srcs), h, w, 4), np.float32)
+    _warp_box(*args, 1, products)  # a 1 x 1 window: the products themselves
+    means = np.zeros_like(products)
+    _warp_box(*args, k, means)
+    for n in range(len(srcs)):
+        expect = cv2.boxFilter(products[n], cv2.CV_32F, (k, k), normalize=True, borderType=cv2.BORDER_REFLECT)
+        np.testing.assert_array_equal(means[n], expect)
+        # the samples against a direct bilinear interpolation at the projection
+        X = np.stack([xv[None, :] * depth, yv[:, None] * depth, depth], -1).astype(np.float64)
+        x = X @ Ms[n].T + es[n]
+        u, v = x[..., 0] / x[..., 2] - 0.5, x[..., 1] / x[..., 2] - 0.5
+        ok = (depth > 0) & (u >= 0) & (v >= 0) & (u <= src_shapes[n][1] - 1.001) & (v <= src_shapes[n][0] - 1.001)
+        np.testing.assert_array_equal(products[n, ..., 3] > 0, ok)
+        u0, v0 = np.floor(u[ok]).astype(int), np.floor(v[ok]).astype(int)
+        a, b = u[ok] - u0, v[ok] - v0
+        im = srcs[n].astype(np.float64)
+        direct = ((1 - b) * ((1 - a) * im[v0, u0] + a * im[v0, u0 + 1])
+                  + b * ((1 - a) * im[v0 + 1, u0] + a * im[v0 + 1, u0 + 1]))
+        np.testing.assert_allclose(products[n, ..., 0][ok], direct, atol=1e-3)
+        np.testing.assert_allclose(products[n, ..., 2][ok], direct * ref[ok], rtol=1e-5, atol=1e-2)
