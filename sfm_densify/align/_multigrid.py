@@ -622,9 +622,9 @@ def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, B
 
 
 class Workspace:
-    """Every array the solver needs for one padded fine shape (about 90 bytes per
-    pixel), kept between calls: fresh arrays of that size cost page faults on each
-    call, which measured up to a third of the solve."""
+    """Every array the solver needs for one padded fine shape besides the system's own
+    (about 50 bytes per pixel), kept between calls: fresh arrays of that size cost page
+    faults on each call, which measured up to a third of the solve."""
 
     def __init__(self, shape: tuple[int, int], coarsest: int):
         hp, wp = shape
