@@ -42,6 +42,8 @@ from numba.typed import List
 import numpy as np
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
+_LEVEL = nb.types.Array(nb.float32, 3, "C")  # a column-split level array
+_LEVEL_LIST = nb.types.ListType(_LEVEL)
 # reductions: reassociation lets LLVM split the sum into vector lanes
 _JIT_SUM = dict(_JIT, fastmath={"reassoc"})
 
@@ -148,32 +150,16 @@ def _carve_levels(pool, start, hs, wd):
     ``pool`` from index ``start``. The fine CX, CY, D are (1, 2, 1) placeholders (each
     solve puts the system's own arrays there). Built in compiled code: typed lists made
     from the interpreter compile numba's list code afresh in every process (0.3 s)."""
-    CXs = List()
-    CYs = List()
-    Ds = List()
-    DGs = List()
-    IVs = List()
-    Xs = List()
-    Bs = List()
+    lists = List.empty_list(_LEVEL_LIST)
+    for _ in range(7):
+        lists.append(List.empty_list(_LEVEL))
     pos = start
     for l in range(len(hs)):
         sh = (hs[l] + 2, 2, (wd[l] + 1) // 2 + 2)
-        fine = (1, 2, 1) if l == 0 else sh
-        a, pos = _take(pool, pos, fine)
-        CXs.append(a)
-        a, pos = _take(pool, pos, fine)
-        CYs.append(a)
-        a, pos = _take(pool, pos, fine)
-        Ds.append(a)
-        a, pos = _take(pool, pos, sh)
-        DGs.append(a)
-        a, pos = _take(pool, pos, sh)
-        IVs.append(a)
-        a, pos = _take(pool, pos, sh)
-        Xs.append(a)
-        a, pos = _take(pool, pos, sh)
-        Bs.append(a)
-    return CXs, CYs, Ds, DGs, IVs, Xs, Bs
+        for t in range(7):
+            a, pos = _take(pool, pos, (1, 2, 1) if l == 0 and t < 3 else sh)
+            lists[t].append(a)
+    return lists[0], lists[1], lists[2], lists[3], lists[4], lists[5], lists[6]
 
 
 def _alloc_hierarchy(h, w, coarsest):
@@ -283,17 +269,19 @@ def _dense_solve(Lc, X, B, DG, w):
 
 
 @nb.njit(**_JIT)
+def _stencil_rows(X, CX, CY, i, a):
+    """The row views a 5-point stencil on half ``a`` of row ``i`` reads: that half, the
+    other half (the left and right neighbours), the halves above and below, the edge
+    weights CX of both halves, and CY above and at the row."""
+    return (X[i, a], X[i, 1 - a], X[i - 1, a], X[i + 1, a], CX[i, a], CX[i, 1 - a],
+            CY[i - 1, a], CY[i, a])
+
+
+@nb.njit(**_JIT)
 def _relax_half(X, B, CX, CY, IV, i, a, n):
     """Gauss-Seidel update of half ``a`` of row ``i`` (n pixels, all of one colour)."""
-    x0 = X[i, a]
-    o = X[i, 1 - a]
-    xm = X[i - 1, a]
-    xp = X[i + 1, a]
+    x0, o, xm, xp, cxa, cxo, cym, cy = _stencil_rows(X, CX, CY, i, a)
     b = B[i, a]
-    cxa = CX[i, a]
-    cxo = CX[i, 1 - a]
-    cym = CY[i - 1, a]
-    cy = CY[i, a]
     iv = IV[i, a]
     if a == 0:
         for k in range(1, n + 1):
@@ -308,15 +296,8 @@ def _relax_half(X, B, CX, CY, IV, i, a, n):
 @nb.njit(**_JIT)
 def _residual_half(R, X, B, CX, CY, DG, i, a, n):
     """R[1..n] = (B - A X) on half ``a`` of row ``i``."""
-    x0 = X[i, a]
-    o = X[i, 1 - a]
-    xm = X[i - 1, a]
-    xp = X[i + 1, a]
+    x0, o, xm, xp, cxa, cxo, cym, cy = _stencil_rows(X, CX, CY, i, a)
     b = B[i, a]
-    cxa = CX[i, a]
-    cxo = CX[i, 1 - a]
-    cym = CY[i - 1, a]
-    cy = CY[i, a]
     dg = DG[i, a]
     if a == 0:
         for k in range(1, n + 1):
@@ -452,14 +433,7 @@ def _matvec32_half(Q, P, CX, CY, D, i, a, n):
     # float32 arithmetic (the differences p_j - p_n are exact for nearby values);
     # only the dot product accumulates in float64
     q = Q[i, a]
-    p0 = P[i, a]
-    o = P[i, 1 - a]
-    pm = P[i - 1, a]
-    pp = P[i + 1, a]
-    cxa = CX[i, a]
-    cxo = CX[i, 1 - a]
-    cym = CY[i - 1, a]
-    cy = CY[i, a]
+    p0, o, pm, pp, cxa, cxo, cym, cy = _stencil_rows(P, CX, CY, i, a)
     d = D[i, a]
     lo = -1 if a == 0 else 0
     s = 0.0
@@ -531,19 +505,9 @@ def _true_residual(R, x, b, CX, CY, D, w):
     n0, n1 = _counts(w)
     s = 0.0
     for i in range(1, h + 1):
-        x0 = x[i]
-        xm = x[i - 1]
-        xp = x[i + 1]
         for a in range(2):
             n = n0 if a == 0 else n1
-            p0 = x0[a]
-            o = x0[1 - a]
-            pm = xm[a]
-            pp = xp[a]
-            cxa = CX[i, a]
-            cxo = CX[i, 1 - a]
-            cym = CY[i - 1, a]
-            cy = CY[i, a]
+            p0, o, pm, pp, cxa, cxo, cym, cy = _stencil_rows(x, CX, CY, i, a)
             d = D[i, a]
             bi = b[i, a]
             ri = R[i, a]
