@@ -1320,11 +1320,49 @@ def _view_block_keys(task: TileTask) -> list[np.ndarray]:
             for e in task.views]
 
 
-def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _vertex_blocks_dense(scaled, table, lo, eps, out):
+    """:func:`_vertex_blocks` through a dense table of the keys' indices over their
+    bounding box (``table[b - lo]``, -1 where no block): the same rule and order."""
+    nx, ny, nz = table.shape
+    for n in nb.prange(scaled.shape[0]):
+        x, y, z = scaled[n, 0], scaled[n, 1], scaled[n, 2]
+        found = -1
+        for combo in range(-1, 8):  # -1: the block the vertex lies in; then the 8 sides
+            if combo < 0:
+                bx, by, bz = math.floor(x), math.floor(y), math.floor(z)
+            else:
+                bx = math.floor(x + eps) if combo & 1 else math.floor(x - eps)
+                by = math.floor(y + eps) if combo & 2 else math.floor(y - eps)
+                bz = math.floor(z + eps) if combo & 4 else math.floor(z - eps)
+            bx -= lo[0]
+            by -= lo[1]
+            bz -= lo[2]
+            if 0 <= bx < nx and 0 <= by < ny and 0 <= bz < nz:
+                found = table[bx, by, bz]
+                if found >= 0:
+                    break
+        out[n] = found
+
+
+def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4,
+                   max_table: int = 1 << 24) -> np.ndarray:
     """(V,) index in the sorted block ``keys`` of the block holding each (V, 3) vertex
     (coordinates in blocks), -1 where none. A vertex on a block face (a voxel of the next
     block at tsdf 0) is given to the block on either side of the face that is there:
-    the one below it may have been pruned (:func:`prune_blocks`)."""
+    the one below it may have been pruned (:func:`prune_blocks`). The blocks' bounding
+    box, where it has at most ``max_table`` blocks, is a dense lookup table (numba, one
+    pass); otherwise sorted-key searches."""
+    if len(keys) and len(scaled):
+        coords = _key_blocks(keys).astype(np.int64)
+        lo = coords.min(0)
+        dims = coords.max(0) - lo + 1
+        if int(np.prod(dims)) <= max_table:
+            table = np.full(tuple(int(d) for d in dims), -1, np.int64)
+            table[tuple((coords - lo).T)] = np.arange(len(keys))
+            out = np.empty(len(scaled), np.int64)
+            _vertex_blocks_dense(np.ascontiguousarray(scaled, dtype=np.float64), table, lo, float(eps), out)
+            return out
 
     def lookup(blocks: np.ndarray) -> np.ndarray:
         k = _block_keys(blocks)

@@ -247,3 +247,22 @@ def test_a_vertex_on_a_block_face_belongs_to_a_block_that_is_there():
     assert keys[at[0]] == _block_keys(np.array([[0, 0, 0]]))[0]
     assert keys[at[1]] == _block_keys(np.array([[2, 0, 0]]))[0]
     assert at[2] == -1
+
+
+def test_the_dense_block_table_gives_the_sorted_search_s_blocks():
+    """The vertex-to-block lookup through a dense table (numba) agrees with the
+    sorted-key search it replaced, also on faces, edges and corners of blocks, and where
+    the block below a face is missing."""
+    from sfm_densify.fusion import _block_keys, _vertex_blocks
+
+    rng = np.random.default_rng(3)
+    blocks = np.unique(rng.integers(-6, 6, (300, 3)), axis=0)
+    keys = np.sort(_block_keys(blocks))
+    v = rng.uniform(-7, 7, (20000, 3))
+    v[::3, 0] = np.round(v[::3, 0])
+    v[::7] = np.round(v[::7])
+    v[::11, 2] = np.round(v[::11, 2]) - 5e-5
+    dense = _vertex_blocks(v, keys)
+    searched = _vertex_blocks(v, keys, max_table=0)
+    np.testing.assert_array_equal(dense, searched)
+    assert 0.1 < (dense >= 0).mean() < 0.9  # both cases present
