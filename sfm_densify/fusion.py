@@ -986,10 +986,23 @@ AUTO_MIN_TILES = 8
 _KEY_BIAS = 1 << 20
 
 
+@nb.njit(cache=True, nogil=True)
+def _block_key(bx, by, bz):
+    """The int64 key of block (bx, by, bz) (|coordinate| < 2^20)."""
+    return ((bx + _KEY_BIAS) << 42) | ((by + _KEY_BIAS) << 21) | (bz + _KEY_BIAS)
+
+
+@nb.njit(cache=True, nogil=True)
+def _keys_of(b):
+    out = np.empty(b.shape[0], np.int64)
+    for n in range(b.shape[0]):
+        out[n] = _block_key(b[n, 0], b[n, 1], b[n, 2])
+    return out
+
+
 def _block_keys(blocks: np.ndarray) -> np.ndarray:
-    """(N,) int64 key of each (N, 3) block coordinate (|coordinate| < 2^20)."""
-    b = blocks.astype(np.int64) + _KEY_BIAS
-    return (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+    """(N,) int64 key of each (N, 3) block coordinate (:func:`_block_key`)."""
+    return _keys_of(np.ascontiguousarray(blocks, dtype=np.int64).reshape(-1, 3))
 
 
 def _key_blocks(keys: np.ndarray) -> np.ndarray:
@@ -1321,10 +1334,8 @@ def _view_block_keys(task: TileTask) -> list[np.ndarray]:
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _vertex_blocks_dense(scaled, table, lo, eps, out):
-    """:func:`_vertex_blocks` through a dense table of the keys' indices over their
-    bounding box (``table[b - lo]``, -1 where no block): the same rule and order."""
-    nx, ny, nz = table.shape
+def _vertex_blocks_in(scaled, keys, eps, out):
+    """:func:`_vertex_blocks` into ``out``, one vertex per iteration."""
     for n in nb.prange(scaled.shape[0]):
         x, y, z = scaled[n, 0], scaled[n, 1], scaled[n, 2]
         found = -1
@@ -1335,54 +1346,24 @@ def _vertex_blocks_dense(scaled, table, lo, eps, out):
                 bx = math.floor(x + eps) if combo & 1 else math.floor(x - eps)
                 by = math.floor(y + eps) if combo & 2 else math.floor(y - eps)
                 bz = math.floor(z + eps) if combo & 4 else math.floor(z - eps)
-            bx -= lo[0]
-            by -= lo[1]
-            bz -= lo[2]
-            if 0 <= bx < nx and 0 <= by < ny and 0 <= bz < nz:
-                found = table[bx, by, bz]
-                if found >= 0:
-                    break
+            k = _block_key(bx, by, bz)
+            at = np.searchsorted(keys, k)
+            if at < keys.shape[0] and keys[at] == k:
+                found = at
+                break
         out[n] = found
 
 
-def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4,
-                   max_table: int = 1 << 24) -> np.ndarray:
+def _vertex_blocks(scaled: np.ndarray, keys: np.ndarray, eps: float = 1e-4) -> np.ndarray:
     """(V,) index in the sorted block ``keys`` of the block holding each (V, 3) vertex
     (coordinates in blocks), -1 where none. A vertex on a block face (a voxel of the next
-    block at tsdf 0) is given to the block on either side of the face that is there:
-    the one below it may have been pruned (:func:`prune_blocks`). The blocks' bounding
-    box, where it has at most ``max_table`` blocks, is a dense lookup table (numba, one
-    pass); otherwise sorted-key searches."""
-    if len(keys) and len(scaled):
-        coords = _key_blocks(keys).astype(np.int64)
-        lo = coords.min(0)
-        dims = coords.max(0) - lo + 1
-        if int(np.prod(dims)) <= max_table:
-            table = np.full(tuple(int(d) for d in dims), -1, np.int64)
-            table[tuple((coords - lo).T)] = np.arange(len(keys))
-            out = np.empty(len(scaled), np.int64)
-            _vertex_blocks_dense(np.ascontiguousarray(scaled, dtype=np.float64), table, lo, float(eps), out)
-            return out
-
-    def lookup(blocks: np.ndarray) -> np.ndarray:
-        k = _block_keys(blocks)
-        at = np.clip(np.searchsorted(keys, k), 0, max(len(keys) - 1, 0))
-        at[(keys[at] != k) if len(keys) else slice(None)] = -1
-        return at
-
-    at = lookup(np.floor(scaled).astype(np.int64))
-    miss = np.flatnonzero(at < 0)
-    if len(miss) and len(keys):
-        s = scaled[miss]
-        sides = (np.floor(s - eps).astype(np.int64), np.floor(s + eps).astype(np.int64))
-        for combo in range(8):  # a fixed order: the result does not depend on the tiling
-            b = np.stack([sides[(combo >> a) & 1][:, a] for a in range(3)], 1)
-            found = lookup(b)
-            take = (at[miss] < 0) & (found >= 0)
-            at[miss[take]] = found[take]
-            if np.all(at[miss] >= 0):
-                break
-    return at
+    block at tsdf 0) is given to the block on either side of the face that is there (the
+    one below it may have been pruned, :func:`prune_blocks`): the first of the 8 blocks
+    within ``eps`` of it, in a fixed order, so the result does not depend on the tiling."""
+    out = np.empty(len(scaled), np.int64)
+    _vertex_blocks_in(np.ascontiguousarray(scaled, dtype=np.float64).reshape(-1, 3),
+                      np.ascontiguousarray(keys, dtype=np.int64), float(eps), out)
+    return out
 
 
 def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray], keys: np.ndarray,

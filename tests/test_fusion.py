@@ -249,20 +249,28 @@ def test_a_vertex_on_a_block_face_belongs_to_a_block_that_is_there():
     assert at[2] == -1
 
 
-def test_the_dense_block_table_gives_the_sorted_search_s_blocks():
-    """The vertex-to-block lookup through a dense table (numba) agrees with the
-    sorted-key search it replaced, also on faces, edges and corners of blocks, and where
-    the block below a face is missing."""
+def test_the_vertex_block_lookup_follows_its_rule_on_faces_edges_and_corners():
+    """The vertex-to-block lookup (numba) agrees with the rule written out directly: the
+    block the vertex lies in, else the first of the 8 blocks within eps of it (x, y, z
+    sides in bit order), on faces, edges and corners of blocks, and where the block
+    below a face is missing."""
     from sfm_densify.fusion import _block_keys, _vertex_blocks
 
     rng = np.random.default_rng(3)
     blocks = np.unique(rng.integers(-6, 6, (300, 3)), axis=0)
     keys = np.sort(_block_keys(blocks))
-    v = rng.uniform(-7, 7, (20000, 3))
+    index = {tuple(b): int(np.searchsorted(keys, k)) for b, k in zip(blocks, _block_keys(blocks))}
+    v = rng.uniform(-7, 7, (3000, 3))
     v[::3, 0] = np.round(v[::3, 0])
     v[::7] = np.round(v[::7])
     v[::11, 2] = np.round(v[::11, 2]) - 5e-5
-    dense = _vertex_blocks(v, keys)
-    searched = _vertex_blocks(v, keys, max_table=0)
-    np.testing.assert_array_equal(dense, searched)
-    assert 0.1 < (dense >= 0).mean() < 0.9  # both cases present
+    eps = 1e-4
+    expect = []
+    for p in v:
+        cands = [tuple(np.floor(p).astype(int))]
+        cands += [tuple(int(np.floor(p[a] + eps if combo >> a & 1 else p[a] - eps)) for a in range(3))
+                  for combo in range(8)]
+        expect.append(next((index[c] for c in cands if c in index), -1))
+    found = _vertex_blocks(v, keys, eps)
+    np.testing.assert_array_equal(found, expect)
+    assert 0.1 < (found >= 0).mean() < 0.9  # both cases present

@@ -81,6 +81,15 @@ def to_natural(S: np.ndarray, hp: int, wp: int) -> np.ndarray:
     return N
 
 
+def to_split(N: np.ndarray) -> np.ndarray:
+    """A new column-split array (zero padding) holding the natural padded (hp, wp) N."""
+    hp, wp = N.shape
+    S = np.zeros(split_shape(hp, wp), dtype=N.dtype)
+    S[1:-1, 0, 1:(wp - 1) // 2 + 1] = N[1:-1, 1:-1:2]
+    S[1:-1, 1, 1:(wp - 2) // 2 + 1] = N[1:-1, 2:-1:2]
+    return S
+
+
 @nb.njit(**_JIT)
 def _diag(CX, CY, D, DG, INVD, w):
     h = CX.shape[0] - 2
@@ -137,59 +146,25 @@ def _level_dims(h, w, coarsest):
 
 
 @nb.njit(**_JIT)
-def _take(pool, pos, shape):
-    """A view of ``shape`` into ``pool`` at ``pos``; the next 16-float (64-byte) aligned
-    position."""
-    n = shape[0] * shape[1] * shape[2]
-    return pool[pos:pos + n].reshape(shape), pos + n + (-n) % 16
-
-
-@nb.njit(**_JIT)
-def _carve_levels(pool, start, hs, wd):
-    """Typed lists (fine first) of CX, CY, D, DG, INVD, X, B: column-split views into
-    ``pool`` from index ``start``. The fine CX, CY, D are (1, 2, 1) placeholders (each
-    solve puts the system's own arrays there). Built in compiled code: typed lists made
-    from the interpreter compile numba's list code afresh in every process (0.3 s)."""
+def _alloc_levels(hs, wd):
+    """Typed lists (fine first) of CX, CY, D, DG, INVD, X, B: zeroed float32 column-split
+    arrays of every level. The fine CX, CY, D are (1, 2, 1) placeholders (each solve
+    puts the system's own arrays there). Built in compiled code: typed lists made from
+    the interpreter compile numba's list code afresh in every process (0.3 s)."""
     lists = List.empty_list(_LEVEL_LIST)
     for _ in range(7):
         lists.append(List.empty_list(_LEVEL))
-    pos = start
     for l in range(len(hs)):
         sh = (hs[l] + 2, 2, (wd[l] + 1) // 2 + 2)
         for t in range(7):
-            a, pos = _take(pool, pos, (1, 2, 1) if l == 0 and t < 3 else sh)
-            lists[t].append(a)
+            lists[t].append(np.zeros((1, 2, 1) if l == 0 and t < 3 else sh, np.float32))
     return lists[0], lists[1], lists[2], lists[3], lists[4], lists[5], lists[6]
 
 
 def _alloc_hierarchy(h, w, coarsest):
-    """Zeroed float32 column-split arrays of every level for a fine level of (h, w)
-    pixels, carved from one block (:func:`_carve_levels`), and the natural widths. One
-    block of several MB gets transparent huge pages (numpy advises them above 4 MB);
-    separate arrays of about 1 MB each do not, and the solver's passes then miss the
-    TLB."""
+    """:func:`_alloc_levels` for a fine level of (h, w) pixels, and the natural widths."""
     hs, wd = _level_dims(h, w, coarsest)
-    n = sum(7 * ((int(hs[l]) + 2) * 2 * ((int(wd[l]) + 1) // 2 + 2) + 16) for l in range(len(hs)))
-    pool = _Pool(np.float32, n)
-    return (*_carve_levels(pool.buf, pool.pos, hs, wd), wd)
-
-
-class _Pool:
-    """Zeroed arrays carved from one allocation, each starting on a 64-byte boundary."""
-
-    def __init__(self, dtype, n_items: int, n_arrays: int = 64):
-        self.dtype = np.dtype(dtype)
-        self.align = 64 // self.dtype.itemsize
-        self.buf = np.zeros(n_items + self.align * (n_arrays + 1), dtype=self.dtype)
-        self.pos = (-(self.buf.ctypes.data // self.dtype.itemsize)) % self.align
-
-    def take(self, shape) -> np.ndarray:
-        n = int(np.prod(shape))
-        out = self.buf[self.pos:self.pos + n].reshape(shape)
-        self.pos += n + (-n) % self.align
-        if self.pos > len(self.buf):
-            raise ValueError("pool exhausted")
-        return out
+    return (*_alloc_levels(hs, wd), wd)
 
 
 @nb.njit(**_JIT)
@@ -342,9 +317,9 @@ def _pre_fused(X, B, CX, CY, IV, DG, Bc, w):
             bc0 = Bc[(i + 1) >> 1, 0]
             bc1 = Bc[(i + 1) >> 1, 1]
             R[n + 1] = 0.0  # (n odd: the pair's second half is padding)
-            for t in range((n + 1) // 2):
-                bc0[t + 1] += R[2 * t + 1]
-                bc1[t + 1] += R[2 * t + 2]
+            for u in range((n + 1) // 2):
+                bc0[u + 1] += R[2 * u + 1]
+                bc1[u + 1] += R[2 * u + 2]
 
 
 @nb.njit(**_JIT_SUM)
@@ -579,7 +554,7 @@ def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, B
     Lc = _fill_hierarchy(escale, CXs, CYs, Ds, DGs, IVs, wd)
     x[:, :, :] = 0.0
     p[:, :, :] = 0.0
-    it = _pcg(x, b, CXs[0], CYs[0], Ds[0], CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, wd)
+    it = _pcg(x, b, CX, CY, D, CXs, CYs, DGs, IVs, Xs, Bs, Lc, rtol, maxiter, q, p, wd)
     if xn.size:
         _from_split(x, xn)
     return it, len(Xs)
@@ -588,19 +563,18 @@ def _solve_in(CX, CY, D, b, escale, rtol, maxiter, CXs, CYs, Ds, DGs, IVs, Xs, B
 class Workspace:
     """Every array the solver needs for one padded fine shape besides the system's own
     (about 50 bytes per pixel), kept between calls: fresh arrays of that size cost page
-    faults on each call, which measured up to a third of the solve."""
+    faults on each call, which measured up to a third of the solve. (Carving them from one
+    block, for transparent huge pages, measured no faster: 12.5-13.1 against 12.6-13.3 ms.)"""
 
     def __init__(self, shape: tuple[int, int], coarsest: int):
         hp, wp = shape
         self.key = (hp, wp, coarsest)
         self.levels = _alloc_hierarchy(hp - 2, wp - 2, coarsest)
-        split = split_shape(hp, wp)
-        self.split = split
-        n = int(np.prod(split))
-        f64 = _Pool(np.float64, n + hp * wp)
-        self.x, self.xn = f64.take(split), f64.take((hp, wp))
-        f32 = _Pool(np.float32, 2 * n)
-        self.q, self.p = f32.take(split), f32.take(split)
+        self.split = split_shape(hp, wp)
+        self.x = np.zeros(self.split)
+        self.xn = np.zeros((hp, wp))
+        self.q = np.zeros(self.split, dtype=np.float32)
+        self.p = np.zeros(self.split, dtype=np.float32)
 
 
 def solve(CX, CY, D, b, escale, coarsest, rtol, maxiter, workspace, natural=True):

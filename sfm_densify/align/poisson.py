@@ -221,15 +221,15 @@ def _scatter_anchors(D, Bs, vm, ys, xs, wa, res, oy, ox):
 
 
 @nb.njit(**_JIT)
-def _log_result(F, Xs, vm, out, solved):
+def _log_result(F, Xs, vm, out):
     """out = float32(F + r) on valid pixels, -inf elsewhere (exp gives 0 there); r from
-    the column-split Xs, or 0 without ``solved``."""
+    the column-split Xs, or 0 where Xs is None."""
     H, W = F.shape
     for i in range(H):
         f = F[i]
         v = vm[i]
         o = out[i]
-        if solved:
+        if Xs is not None:
             x0 = Xs[i + 1, 0]
             x1 = Xs[i + 1, 1]
             for k in range((W + 1) // 2):
@@ -371,7 +371,7 @@ def solve_poisson_system(
     edge_scale : float
         Scale of the coarse-level edge weights (0.5: see ``_coarsen``).
     _workspace : private; the solver's buffers (then ``r_p`` is a view into them).
-    _natural : private; False: the multigrid returns r in its column-split layout.
+    _natural : private; False: r comes back in the multigrid's column-split layout.
 
     Returns
     -------
@@ -384,6 +384,8 @@ def solve_poisson_system(
     if solver == "direct":
         r_p = np.zeros((H + 2, W + 2))
         r_p[1:-1, 1:-1] = _solve_direct(system.cx, system.cy, system.d, system.b, vm)
+        if not _natural:
+            r_p = _multigrid.to_split(r_p)
         info = dict(solver="direct", iterations=0, levels=1)
     elif solver == "multigrid":
         ws = _workspace if _workspace is not None else _multigrid.Workspace((H + 2, W + 2), int(coarsest))
@@ -535,7 +537,7 @@ def poisson_align(
     t1 = time.perf_counter()
     vm, f = system.valid, system.f
     H, W = f.shape
-    r_s = np.zeros((1, 2, 1))  # the column-split correction, where one is solved for
+    r_s = None  # the column-split correction, where one is solved for
     if system.n_points == 1 and anchor_radius <= 0 and global_fit:
         info = dict(solver="none (one point: scale-only fit)", iterations=0, levels=0,
                     seconds=0.0)
@@ -545,16 +547,11 @@ def poisson_align(
         # reference, always solves
         info = dict(solver=f"none (anchors within {skip_below:g} of the global fit)", iterations=0,
                     levels=0, seconds=0.0)
-    elif solver == "multigrid":
+    else:
         r_s, info = solve_poisson_system(system, solver=solver, rtol=rtol, _workspace=workspace,
                                          _natural=False, **solver_options)
-    else:
-        r_p, info = solve_poisson_system(system, solver=solver, rtol=rtol, **solver_options)
-        r_s = np.zeros(_multigrid.split_shape(H + 2, W + 2))  # even, odd columns apart
-        r_s[1:-1, 0, 1:(W + 1) // 2 + 1] = r_p[1:-1, 1:-1:2]
-        r_s[1:-1, 1, 1:W // 2 + 1] = r_p[1:-1, 2:-1:2]
     out = np.empty((H, W), dtype=np.float32)
-    _log_result(f, r_s, vm, out, r_s.shape[0] > 1)
+    _log_result(f, r_s, vm, out)
     np.exp(out, out=out)
     if return_info:
         info = dict(info, alpha=system.alpha, beta=system.beta,
