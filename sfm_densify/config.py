@@ -231,7 +231,7 @@ class DepthConfig(_Section):
               "at 10% depth difference, so texture-less regions keep their input depth.",
         unit="cost units", minimum=0.0)
     mv_sweep_planes: int = option(
-        24, "Constant-depth planes of the multi-view stage's coarse plane sweep (at a quarter of the "
+        48, "Constant-depth planes of the multi-view stage's coarse plane sweep (at a quarter of the "
             "view's resolution, log-spaced over 0.6 to 1.6 times the range of the view's input depth): "
             "it finds depths far from the input's where the images prefer them, such as a wall that "
             "interpolation pulled towards a foreground object. 0: off.", unit="planes", minimum=0, maximum=128)

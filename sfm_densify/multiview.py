@@ -18,7 +18,7 @@ Method
 * **Wide hypotheses.** Where the input is far off (a wall that interpolation between
   the SfM points of a foreground object pulled forward), no scale or shift reaches the
   true depth: a coarse fronto-parallel plane sweep at a quarter of the resolution
-  (:func:`plane_sweep`) proposes, per pixel, the best of 24 planes over the view's depth
+  (:func:`plane_sweep`) proposes, per pixel, the best of 48 planes over the view's depth
   range, refined by a parabola, as one more hypothesis map of the first round; like
   every depth brought from elsewhere it must beat the kept one by the margin.
 * **Scene planes.** Dominant planes of the SfM points (:func:`scene_planes`: floors,
@@ -139,7 +139,7 @@ class MultiViewParams:
     full_window: int = 9
     full_edge_window: int = 5
     ratio_median: int = 5
-    sweep_planes: int = 24
+    sweep_planes: int = 48
     sweep_scale: float = 0.25
     sweep_window: int = 7
     sweep_range: tuple = (0.6, 1.6)
@@ -154,6 +154,10 @@ class MultiViewParams:
     few_sources_penalty: float = 0.2
 
     def __post_init__(self) -> None:
+        per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
+        if len({len(t) for t in per_round}) != 1:
+            raise ValueError("round_scales, round_shifts, round_directions and round_windows must give one entry "
+                             f"per search round, got {[len(t) for t in per_round]} entries")
         for n in tuple(self.round_directions) + (self.sfm_directions,):
             if n not in (4, 8):
                 raise ValueError(f"shift directions must be 4 or 8, got {n}")

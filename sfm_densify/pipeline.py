@@ -810,8 +810,10 @@ class _SourceImages:
             logger.warning("multi-view stage: %s keeps its input depth: %s", view.name, note)
             return depth, np.zeros(depth.shape, np.float32), {"sources": [], "note": note}
         d = cfg.depth
+        rounds = len(MultiViewParams.round_scales)  # the first round at the wider window
         res = refine_depth(image, depth, view.K, view.cam_from_world, sources,
-                           MultiViewParams(window=d.mv_window + 2, round_windows=(d.mv_window + 2, d.mv_window),
+                           MultiViewParams(window=d.mv_window + 2,
+                                           round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
                                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
                                            sweep_planes=d.mv_sweep_planes),
                            sparse_depth=sparse_depth, planes=planes)

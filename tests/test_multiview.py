@@ -282,6 +282,11 @@ def test_shift_directions_other_than_4_or_8_are_refused():
         MultiViewParams(sfm_directions=2)
 
 
+def test_round_settings_of_different_lengths_are_refused():
+    with pytest.raises(ValueError, match=r"one entry per search round, got \[2, 2, 3, 2\]"):
+        MultiViewParams(round_directions=(4, 4, 4))
+
+
 @pytest.mark.parametrize("k", [3, 5, 7, 9])
 @pytest.mark.parametrize("shape, src_shapes", [((48, 64), [(48, 64), (56, 70), (40, 50)]),
                                                 ((5, 4), [(5, 4), (6, 3)])])

@@ -1,0 +1,101 @@
+"""Where the withheld-track error of a lund output sits.
+
+Usage::
+
+    python bench/bench_lund_errors.py OUT [--seed 0] [--baseline OUT2]
+
+``OUT`` is a finished run of ``../shared/data/photos/lund`` with 10% of the tracks withheld
+at ``--seed`` (``python bench/bench_realdata.py --sets lund`` writes them under
+``runs/realdata/lund/<preset>_s<seed>``). Prints REL, delta1 and each group's share of the
+summed relative error: by track length, by the point's reprojection error, for the
+observations off by more than a factor 1.25 (delta1 failures), and for the withheld
+points whose observations err in opposite directions (too far in one image, too near in
+another: a wrong reference, which no depth map can match in both). ``--baseline`` scores
+a second output at the same observations. Skips when the data set is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photos" / "lund"
+
+
+def withheld_observations(out: Path, seed: int) -> dict:
+    """Per withheld observation: reference depth, predicted depth (0 = none), point id,
+    track length and reprojection error (px), as arrays."""
+    from sfm_densify.geometry import sample_at
+    from sfm_densify.scene import iter_views, read_reconstruction
+    from sfm_densify.sparse import heldout_point_ids, observations
+    from sfm_densify.workspace import Workspace
+
+    rec = read_reconstruction(DATA / "sparse" / "0")
+    held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
+    ws = Workspace(out)
+    cols = {k: [] for k in ("ref", "pred", "point", "track", "reproj")}
+    for view, _, _ in iter_views(rec):
+        npy = ws.depth_paths(view.name)[0]
+        if not npy.exists():
+            continue
+        uv, z, pid, *_ = observations(rec, view, only=held)
+        if len(z) == 0:
+            continue
+        cols["ref"].append(z)
+        cols["pred"].append(sample_at(np.load(npy), uv)[0])
+        cols["point"].append(pid)
+        cols["track"].append([rec.points3D[int(i)].track.length() for i in pid])
+        cols["reproj"].append([rec.points3D[int(i)].error for i in pid])
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--seed", type=int, default=0, help="holdout seed of the run")
+    ap.add_argument("--baseline", type=Path, default=None, help="a second output, scored alike")
+    args = ap.parse_args(argv)
+    if not (DATA / "sparse" / "0").is_dir():
+        print(f"skip: {DATA} is absent (the shared data set is not on this machine)")
+        return 0
+    o = withheld_observations(args.out, args.seed)
+    g, p = o["ref"], o["pred"]
+    base = withheld_observations(args.baseline, args.seed)["pred"] if args.baseline else None
+    ok = p > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(ok, np.abs(p - g) / g, 0.0)
+        ratio = np.where(ok, np.maximum(p / g, g / p), 1.0)
+        rel_b = np.where(base > 0, np.abs(base - g) / g, 0.0) if base is not None else None
+    total = rel[ok].sum()
+    print(f"{args.out}: {len(g)} withheld observations, {ok.sum()} with a depth; "
+          f"REL {rel[ok].mean():.4f}, delta1 {(ratio[ok] < 1.25).mean():.4f}")
+    # a withheld point off by more than 25% too far in one image and too near in another
+    far, near = ok & (p > 1.25 * g), ok & (p < g / 1.25)
+    both = np.intersect1d(o["point"][far], o["point"][near])
+    groups = [(f"track length {name}", (o["track"] >= lo) & (o["track"] <= hi))
+              for name, lo, hi in (("2", 2, 2), ("3", 3, 3), ("4-5", 4, 5), ("6+", 6, 10 ** 6))]
+    groups += [(f"reprojection {lo}-{hi} px", (o["reproj"] >= lo) & (o["reproj"] < hi))
+               for lo, hi in ((0, 0.5), (0.5, 1), (1, 2), (2, 99))]
+    groups += [("delta1 failures: too far", far), ("delta1 failures: too near", near),
+               ("points too far and too near", np.isin(o["point"], both))]
+    print(f"{'group':30s} {'obs':>5s} {'share':>6s} {'REL':>7s} {'of REL sum':>10s}"
+          + (f" {'baseline REL':>12s}" if base is not None else ""))
+    for name, m in groups:
+        m = m & ok
+        if not m.any():
+            continue
+        line = f"{name:30s} {m.sum():5d} {m.sum() / ok.sum():6.3f} {rel[m].mean():7.4f} {rel[m].sum() / total:10.3f}"
+        if base is not None:
+            mb = m & (base > 0)
+            line += f" {rel_b[mb].mean() if mb.any() else float('nan'):12.4f}"
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
