@@ -21,6 +21,10 @@ Method
   (:func:`plane_sweep`) proposes, per pixel, the best of 48 planes over the view's depth
   range, refined by a parabola, as one more hypothesis map of the first round; like
   every depth brought from elsewhere it must beat the kept one by the margin.
+* **View planes.** Planes fitted to the depths the sweep accepted in the view
+  (:func:`view_planes`; walls, not floors) give one more first-round hypothesis map
+  each: a plain wall with too few SfM points for a scene plane still has sweep matches
+  on its faintly textured patches, and its plane carries their depth across the rest.
 * **Scene planes.** Dominant planes of the SfM points (:func:`scene_planes`: floors,
   walls, facades) give one more first-round hypothesis map each: the depth at which
   the pixel's ray meets the plane, where that lies within the SfM points' height range.
@@ -118,7 +122,12 @@ class MultiViewParams:
         given to :func:`refine_depth`) are hypotheses of the first round where they differ
         from the current depth by more than ``plane_min_change`` and at most
         ``plane_max_change`` (both in log depth; 0.75 is a factor 2.1); each must beat the
-        kept hypothesis by ``plane_margin``.
+        kept hypothesis by ``plane_margin``. The view planes likewise.
+    view_planes, view_plane_share : at most ``view_planes`` planes fitted to the plane
+        sweep's accepted depths of the view (:func:`view_planes`), each with at least
+        ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
+        A wall with too few SfM points for a scene plane still has sweep matches on its
+        textured patches; its plane carries their depth across the rest of it.
     """
 
     window: int = 7
@@ -152,6 +161,8 @@ class MultiViewParams:
     plane_min_change: float = 0.05
     plane_max_change: float = 0.75
     few_sources_penalty: float = 0.2
+    view_planes: int = 5
+    view_plane_share: float = 0.05
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
@@ -959,6 +970,51 @@ def plane_depths(planes: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray,
     return out
 
 
+#: the pose of the camera frame in itself: planes fitted in the camera frame
+_CAMERA = np.hstack([np.eye(3), np.zeros((3, 1))])
+#: view planes: at most this many sweep depths are fitted, with this many RANSAC triples
+#: per plane, inliers within this share of their median depth (the scene planes' rule)
+VIEW_PLANE_POINTS = 4000
+VIEW_PLANE_ITERATIONS = 400
+VIEW_PLANE_TOL = 0.01
+
+
+def view_planes(swept: np.ndarray, xv: np.ndarray, yv: np.ndarray, max_planes: int, min_share: float,
+                up: Optional[np.ndarray] = None) -> np.ndarray:
+    """Planes through a view's plane-sweep depths, in the camera frame.
+
+    Parameters
+    ----------
+    swept : (h, w) depth that the sweep accepted (camera z, 0 = none).
+    xv, yv : (w,) and (h,) pixel rays ``(xv[j], yv[i], 1)`` on the normalised image plane.
+    max_planes, min_share : at most this many planes (sequential RANSAC, seeded, inliers
+        within 1% of the median swept depth), each holding at least ``min_share`` of the
+        fitted depths.
+    up : (3,) the world's up axis in the camera frame, or None. Planes within 25 degrees
+        of horizontal are dropped then: the scene planes carry floors and the ground
+        from the SfM points, more precisely than a quarter-resolution sweep, whose
+        slightly tilted ground planes measured a loss of ground recall.
+
+    Returns
+    -------
+    (P, 4) float64 rows ``(n, c)``, ``n . X_c + c = 0``; (0, 4) when fewer than 200
+    pixels were swept.
+    """
+    ys, xs = np.nonzero(swept > 0)
+    if len(ys) < 200:
+        return np.zeros((0, 4))
+    step = max(1, len(ys) // VIEW_PLANE_POINTS)
+    ys, xs = ys[::step], xs[::step]
+    z = swept[ys, xs].astype(np.float64)
+    X = np.stack([xv[xs] * z, yv[ys] * z, z], 1)
+    fitted = scene_planes(X, VIEW_PLANE_TOL * float(np.median(z)), max_planes=max_planes, min_inliers=100,
+                          min_share=min_share, iterations=VIEW_PLANE_ITERATIONS).planes
+    if up is not None and len(fitted):
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        fitted = fitted[np.abs(fitted[:, :3] @ up) <= math.cos(math.radians(25))]
+    return fitted.reshape(-1, 4)
+
+
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                  sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
                  sparse_depth: Optional[np.ndarray] = None, planes: Optional[ScenePlanes] = None) -> MultiViewResult:
@@ -973,7 +1029,8 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         that thin structures between points of the background can be found.
     planes : :class:`ScenePlanes` (world frame, the poses' units), optional: each plane's
         depth is a hypothesis of the first round, where its point lies within the planes'
-        height range (a floor seen between objects, a wall behind them).
+        height range (a floor seen between objects, a wall behind them). Its up axis also
+        keeps horizontal planes out of the view planes (:func:`view_planes`).
     K : (3, 3) undistorted intrinsics, pixels. cam_from_world : (3, 4) pose.
     sources : the source views (any sizes and intrinsics), poses in the depth's units.
     params : :class:`MultiViewParams`.
@@ -1008,11 +1065,24 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
                                 (half.h, half.w))
         maps = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS[:params.sfm_directions]]
         extra = [(m, params.margin) for m in maps]
+    n_view_planes = 0
     if params.sweep_planes:
         t1 = time.perf_counter()
         swept = plane_sweep(grey, depth, K, sources, rel, params)
         if swept is not None:
-            extra.append((_resize_depth(swept, (half.h, half.w)), params.sweep_margin))
+            swept_h = _resize_depth(swept, (half.h, half.w))
+            extra.append((swept_h, params.sweep_margin))
+            if params.view_planes:
+                up_c = None if planes is None or planes.up is None else T[:, :3] @ planes.up
+                vp = view_planes(swept_h, half.xv, half.yv, params.view_planes, params.view_plane_share, up_c)
+                valid = prior_h > 0
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    for z in plane_depths(vp, _CAMERA, half.xv, half.yv):
+                        change = np.abs(np.log(z / prior_h))
+                        take = valid & (change > params.plane_min_change) & (change <= params.plane_max_change)
+                        if take.mean() >= 0.01:
+                            extra.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
+                            n_view_planes += 1
         timings["sweep"] = time.perf_counter() - t1
     n_planes = 0
     if planes is not None and len(planes):
@@ -1067,5 +1137,5 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     timings["total"] = time.perf_counter() - t0
     return MultiViewResult(out, score, timings=timings,
                            info={"sources": len(sources), "textured_share": float(textured_h.mean()),
-                                 "planes": n_planes})
+                                 "planes": n_planes, "view_planes": n_view_planes})
 

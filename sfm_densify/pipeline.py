@@ -815,7 +815,7 @@ class _SourceImages:
                            MultiViewParams(window=d.mv_window + 2,
                                            round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
                                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
-                                           sweep_planes=d.mv_sweep_planes),
+                                           sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes),
                            sparse_depth=sparse_depth, planes=planes)
         info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0)}
         if problems:

@@ -130,6 +130,35 @@ def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane()
     assert np.median(np.abs(_inner(off.depth) / _inner(ref.depth) - 1)) > 0.25
 
 
+def test_view_planes_recovers_a_wall_from_swept_depths_and_leaves_the_floor_to_the_scene_planes():
+    """A sweep map (camera frame: y down) holding a wall at z = 6, a floor at y = 1.2 and
+    scattered wrong depths: the wall's plane comes back within the depths' noise; with
+    the world's up given, the floor does not."""
+    from sfm_densify.multiview import plane_depths, view_planes
+
+    h, w = 60, 80
+    xv = (np.arange(w) + 0.5 - w / 2) / 60.0
+    yv = (np.arange(h) + 0.5 - h / 2) / 60.0
+    rng = np.random.default_rng(2)
+    swept = np.zeros((h, w), np.float32)
+    wall = np.zeros((h, w), bool)
+    wall[:25, :] = True
+    swept[wall] = 6.0 * (1 + rng.normal(0, 0.002, wall.sum()))
+    floor_rows = np.arange(35, h)
+    swept[35:, :] = (1.2 / yv[floor_rows])[:, None]  # the ray (x, y, 1) z meets y = 1.2 at z = 1.2 / y
+    wrong = rng.random((h, w)) < 0.15
+    swept[wrong] = rng.uniform(2, 10, wrong.sum())
+    both = view_planes(swept, xv, yv, max_planes=4, min_share=0.1)
+    assert len(both) == 2
+    walls_only = view_planes(swept, xv, yv, max_planes=4, min_share=0.1, up=np.array([0.0, -1.0, 0.0]))
+    assert len(walls_only) == 1
+    n, c = walls_only[0, :3], walls_only[0, 3]
+    assert abs(abs(n[2]) - 1) < 1e-3 and abs(-c / n[2] - 6.0) < 0.01
+    z = plane_depths(walls_only, np.c_[np.eye(3), np.zeros(3)], xv, yv)[0]
+    np.testing.assert_allclose(z, 6.0, rtol=0.005)
+    assert len(view_planes(np.zeros((h, w), np.float32), xv, yv, 4, 0.1)) == 0  # nothing swept
+
+
 def test_scene_planes_finds_a_floor_and_a_wall_among_outliers():
     from sfm_densify.multiview import plane_depths, scene_planes
 
