@@ -28,25 +28,34 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photos"
 
 
 def withheld_observations(out: Path, seed: int) -> dict:
-    """Per withheld observation: reference depth, predicted depth (0 = none), point id,
-    track length and reprojection error (px), as arrays."""
+    """Per withheld observation of the views that ``out`` holds a depth map of: view
+    name, reference depth (output units), predicted depth (0 = none), point id, track
+    length and reprojection error (px), as arrays."""
+    import json
+
     from sfm_densify.geometry import sample_at
     from sfm_densify.scene import iter_views, read_reconstruction
     from sfm_densify.sparse import heldout_point_ids, observations
     from sfm_densify.workspace import Workspace
 
+    if not (out / "report.json").is_file():
+        raise SystemExit(f"{out}: no report.json, not a finished output")
+    scale = float(json.loads((out / "report.json").read_text()).get("scale", 1.0))
     rec = read_reconstruction(DATA / "sparse" / "0")
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
     ws = Workspace(out)
-    cols = {k: [] for k in ("ref", "pred", "point", "track", "reproj")}
+    cols = {k: [] for k in ("view", "ref", "pred", "point", "track", "reproj")}
     for view, _, _ in iter_views(rec):
+        if view is None:
+            continue
         npy = ws.depth_paths(view.name)[0]
         if not npy.exists():
             continue
         uv, z, pid, *_ = observations(rec, view, only=held)
         if len(z) == 0:
             continue
-        cols["ref"].append(z)
+        cols["view"].append([view.name] * len(z))
+        cols["ref"].append(z * scale)
         cols["pred"].append(sample_at(np.load(npy), uv)[0])
         cols["point"].append(pid)
         cols["track"].append([rec.points3D[int(i)].track.length() for i in pid])
@@ -65,7 +74,11 @@ def main(argv=None) -> int:
         return 0
     o = withheld_observations(args.out, args.seed)
     g, p = o["ref"], o["pred"]
-    base = withheld_observations(args.baseline, args.seed)["pred"] if args.baseline else None
+    base = None
+    if args.baseline:  # the baseline's prediction at the same (view, point), 0 where it has none
+        b = withheld_observations(args.baseline, args.seed)
+        at = {(v, int(q)): x for v, q, x in zip(b["view"], b["point"], b["pred"])}
+        base = np.array([at.get((v, int(q)), 0.0) for v, q in zip(o["view"], o["point"])])
     ok = p > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(ok, np.abs(p - g) / g, 0.0)

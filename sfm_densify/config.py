@@ -236,9 +236,11 @@ class DepthConfig(_Section):
             "it finds depths far from the input's where the images prefer them, such as a wall that "
             "interpolation pulled towards a foreground object. 0: off.", unit="planes", minimum=0, maximum=128)
     mv_view_planes: int = option(
-        5, "Planes fitted to each view's plane-sweep depths (walls: within 25 degrees of vertical when "
-           "the scene planes give the up axis) whose depth the multi-view stage tests as a hypothesis: a "
-           "plain wall with too few SfM points for a scene plane. 0: off.", unit="planes", minimum=0, maximum=16)
+        5, "Planes fitted to each view's plane-sweep depths whose depth the multi-view stage tests as a "
+           "hypothesis: a plain wall with too few SfM points for a scene plane. Of those fitted, planes within "
+           "25 degrees of horizontal are dropped when the scene planes give the up axis (with "
+           "--mv-scene-planes 0 they stay); needs the sweep (--mv-sweep-planes). 0: off.", unit="planes",
+        minimum=0, maximum=16)
     mv_scene_planes: int = option(
         8, "Dominant planes fitted to the SfM points (floors, walls, facades; sequential RANSAC, inliers "
            "within 1% of the median SfM depth) whose depth the multi-view stage tests as a hypothesis in "

@@ -1015,6 +1015,27 @@ def view_planes(swept: np.ndarray, xv: np.ndarray, yv: np.ndarray, max_planes: i
     return fitted.reshape(-1, 4)
 
 
+def _plane_hypotheses(rows: np.ndarray, pose: np.ndarray, prior: np.ndarray, xv: np.ndarray, yv: np.ndarray,
+                      params: MultiViewParams, support=None) -> list:
+    """First-round ``(map, margin)`` hypotheses, one per plane: the depth at which each
+    pixel's ray meets the plane, where it moves the ``prior`` (h, w) by more than
+    ``params.plane_min_change`` and at most ``params.plane_max_change`` (log depth) and
+    ``support(z)`` (an (h, w) bool, optional) allows it; a plane that would cover less
+    than 1% of the view is left out. ``rows`` (P, 4) planes in the frame that ``pose``
+    (3, 4) maps to the camera's."""
+    out = []
+    valid = prior > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for z in plane_depths(rows, pose, xv, yv):
+            change = np.abs(np.log(z / prior))
+            take = valid & (change > params.plane_min_change) & (change <= params.plane_max_change)
+            if support is not None:
+                take &= support(z)
+            if take.mean() >= 0.01:
+                out.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
+    return out
+
+
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                  sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
                  sparse_depth: Optional[np.ndarray] = None, planes: Optional[ScenePlanes] = None) -> MultiViewResult:
@@ -1072,29 +1093,19 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         if swept is not None:
             swept_h = _resize_depth(swept, (half.h, half.w))
             extra.append((swept_h, params.sweep_margin))
-            if params.view_planes:
+            if params.view_planes:  # fitted here, so the sweep's time includes them
                 up_c = None if planes is None or planes.up is None else T[:, :3] @ planes.up
                 vp = view_planes(swept_h, half.xv, half.yv, params.view_planes, params.view_plane_share, up_c)
-                valid = prior_h > 0
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    for z in plane_depths(vp, _CAMERA, half.xv, half.yv):
-                        change = np.abs(np.log(z / prior_h))
-                        take = valid & (change > params.plane_min_change) & (change <= params.plane_max_change)
-                        if take.mean() >= 0.01:
-                            extra.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
-                            n_view_planes += 1
+                hyps = _plane_hypotheses(vp, _CAMERA, prior_h, half.xv, half.yv, params)
+                extra += hyps
+                n_view_planes = len(hyps)
         timings["sweep"] = time.perf_counter() - t1
     n_planes = 0
     if planes is not None and len(planes):
-        valid = prior_h > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for z in plane_depths(planes.planes, T, half.xv, half.yv):
-                change = np.abs(np.log(z / prior_h))
-                take = (valid & (change > params.plane_min_change) & (change <= params.plane_max_change)
-                        & plane_support(planes, z, T, half.xv, half.yv))
-                if take.mean() >= 0.01:
-                    extra.append((np.where(take, z, 0).astype(np.float32), params.plane_margin))
-                    n_planes += 1
+        hyps = _plane_hypotheses(planes.planes, T, prior_h, half.xv, half.yv, params,
+                                 support=lambda z: plane_support(planes, z, T, half.xv, half.yv))
+        extra += hyps
+        n_planes = len(hyps)
     d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
     timings["search"] = time.perf_counter() - t0
     t1 = time.perf_counter()

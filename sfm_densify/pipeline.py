@@ -817,7 +817,8 @@ class _SourceImages:
                                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
                                            sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes),
                            sparse_depth=sparse_depth, planes=planes)
-        info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0)}
+        info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0),
+                "view_planes": res.info.get("view_planes", 0)}
         if problems:
             info["note"] = "unreadable neighbours left out: " + "; ".join(problems)
         return res.depth, res.score, info

@@ -159,6 +159,29 @@ def test_view_planes_recovers_a_wall_from_swept_depths_and_leaves_the_floor_to_t
     assert len(view_planes(np.zeros((h, w), np.float32), xv, yv, 4, 0.1)) == 0  # nothing swept
 
 
+def test_the_view_planes_of_a_swept_wall_are_tested_and_horizontal_ones_are_not():
+    """The wall of the sweep test: a plane through its swept depths is a hypothesis, and
+    the depth is corrected; given a world up axis along the wall's normal (so the wall
+    counts as horizontal), it is dropped; along the world's y axis (the wall vertical),
+    it stays."""
+    from sfm_densify.multiview import ScenePlanes
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 7.0)), CENTERS)
+    ref = views[1]
+    prior = ref.depth * np.float32(0.7)
+    no_planes = np.zeros((0, 4))
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))
+    assert res.info["view_planes"] >= 1  # the noisy swept depths may hold it as parallel slabs
+    assert np.median(np.abs(_inner(res.depth) / _inner(ref.depth) - 1)) < 0.005
+    flat = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1),
+                        planes=ScenePlanes(no_planes, up=np.array([0.0, 0.0, 1.0])))
+    assert flat.info["view_planes"] == 0 and flat.info["planes"] == 0
+    upright = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1),
+                           planes=ScenePlanes(no_planes, up=np.array([0.0, -1.0, 0.0])))
+    assert upright.info["view_planes"] == res.info["view_planes"]
+    np.testing.assert_array_equal(upright.depth, res.depth)
+
+
 def test_scene_planes_finds_a_floor_and_a_wall_among_outliers():
     from sfm_densify.multiview import plane_depths, scene_planes
 
