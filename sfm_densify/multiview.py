@@ -972,11 +972,13 @@ def plane_depths(planes: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray,
 
 #: the pose of the camera frame in itself: planes fitted in the camera frame
 _CAMERA = np.hstack([np.eye(3), np.zeros((3, 1))])
+#: planes (scene and view planes): inlier distance as a share of the median depth of the
+#: points fitted
+PLANE_TOL = 0.01
 #: view planes: at most this many sweep depths are fitted, with this many RANSAC triples
-#: per plane, inliers within this share of their median depth (the scene planes' rule)
+#: per plane
 VIEW_PLANE_POINTS = 4000
 VIEW_PLANE_ITERATIONS = 400
-VIEW_PLANE_TOL = 0.01
 
 
 def view_planes(swept: np.ndarray, xv: np.ndarray, yv: np.ndarray, max_planes: int, min_share: float,
@@ -1007,7 +1009,7 @@ def view_planes(swept: np.ndarray, xv: np.ndarray, yv: np.ndarray, max_planes: i
     ys, xs = ys[::step], xs[::step]
     z = swept[ys, xs].astype(np.float64)
     X = np.stack([xv[xs] * z, yv[ys] * z, z], 1)
-    fitted = scene_planes(X, VIEW_PLANE_TOL * float(np.median(z)), max_planes=max_planes, min_inliers=100,
+    fitted = scene_planes(X, PLANE_TOL * float(np.median(z)), max_planes=max_planes, min_inliers=100,
                           min_share=min_share, iterations=VIEW_PLANE_ITERATIONS).planes
     if up is not None and len(fitted):
         up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)

@@ -725,9 +725,7 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
                         depth_png=depth_png, score_png=score_png, mv_info=mv_info, sky=sky_share, timings=timings)
 
 
-#: scene planes: inlier distance as a share of the median SfM depth, and at most this many
-#: points (evenly spaced) go into the RANSAC
-PLANE_TOL = 0.01
+#: scene planes: at most this many SfM points (evenly spaced) go into the RANSAC
 PLANE_MAX_POINTS = 20000
 
 
@@ -735,7 +733,7 @@ def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes
     """:class:`~sfm_densify.multiview.ScenePlanes` (world, SfM units) of the points not
     withheld, preferring those seen by 3 or more images (better triangulated) when there
     are enough of them; ``up``: the cameras' up axis or None."""
-    from .multiview import scene_planes
+    from .multiview import PLANE_TOL, scene_planes
 
     keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held)))
     long = keep & (np.diff(tracks.point_start) >= 3)
