@@ -159,6 +159,14 @@ class DepthConfig(_Section):
         0.03, "Planar prior: how far beyond the triangulation of the view's SfM points the nearest "
               "point's depth is carried; farther pixels get no depth.", unit="fraction of the image diagonal",
         minimum=0.0)
+    planar_edge_softness: float = option(
+        5.0, "Planar prior: edge-aware interpolation. Inside each triangle of SfM points, a point's "
+              "weight is divided by e for every this much colour step (the largest on the straight "
+              "line from the pixel to the point, each step divided by 1 + a quarter of the median "
+              "gradient around it, so texture counts little), so a point behind an image edge, on "
+              "another surface, hardly counts. 0 = plain linear interpolation (the default preset, "
+              "whose multi-view stage finds the edges; 5 in fast).",
+        unit="CIELAB colour difference, 8-bit scale", minimum=0.0)
     refiner: Union[str, Path, Any, None] = option(
         None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), 'ldcm-small' (the "
               "project's own LDCM-small network, shipped in the package, no download), or an LDCM "
@@ -498,12 +506,15 @@ def option_fields() -> list[tuple[str, dataclasses.Field]]:
     return out
 
 
-#: Named presets. ``fast``: the embedded planar prior, Poisson alignment, no refiner, no
-#: multi-view stage. ``default`` (what a plain run uses): the same with the multi-view
-#: photometric stage, the triangulation-angle filter and the single-view rule in fusion.
+#: Named presets. ``fast``: the embedded planar prior (edge-aware), Poisson alignment, no
+#: refiner, no multi-view stage. ``default`` (what a plain run uses): the planar prior's
+#: plain linear interpolation, the multi-view photometric stage, the triangulation-angle
+#: filter and the single-view rule in fusion.
 PRESETS: dict[str, DensifyConfig] = {
     "fast": DensifyConfig(preset="fast"),
-    "default": DensifyConfig(depth=DepthConfig(multiview=True),
+    # planar_edge_softness 0: the multi-view stage finds the edges from the photos, and
+    # started from the edge-gated coarse depth it measured no better (README, Measured)
+    "default": DensifyConfig(depth=DepthConfig(multiview=True, planar_edge_softness=0.0),
                              fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True,
                                                  visibility_filter=True, free_space_tol=0.02),
                              preset="default"),

@@ -249,7 +249,8 @@ def make_prior(config: DensifyConfig) -> Prior:
     """The prior stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
     spec = config.depth.prior
     if spec == "planar":
-        return PlanarPrior(max_extrapolation=config.depth.planar_extrapolation)
+        return PlanarPrior(max_extrapolation=config.depth.planar_extrapolation,
+                           edge_softness=config.depth.planar_edge_softness)
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
     from .models import load_prior

@@ -29,6 +29,9 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
+#: Default image-edge softness of the planar prior (CIELAB units, 8-bit scale).
+EDGE_SOFTNESS = 5.0
+
 PriorKind = Literal["depth", "disparity"]
 
 
@@ -88,25 +91,39 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _triangle(simplices, uv, t):
+    """Triangle t's vertex indices, their pixel coordinates and the barycentric
+    determinant (0 for a degenerate triangle)."""
+    a, b, c = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+    xa, ya = uv[a, 0], uv[a, 1]
+    xb, yb = uv[b, 0], uv[b, 1]
+    xc, yc = uv[c, 0], uv[c, 1]
+    return a, b, c, xa, ya, xb, yb, xc, yc, (yb - yc) * (xa - xc) + (xc - xb) * (ya - yc)
+
+
 @nb.njit(cache=True, nogil=True)
-def _rasterize_triangles(simplices, uv, values, out):
-    """Barycentric interpolation of ``values`` over each triangle, at the pixel centres
-    inside it (COLMAP convention: pixel (i, j) has its centre at (j + 0.5, i + 0.5)).
-    A pixel on an edge shared by two triangles gets the same value from either."""
-    H, W = out.shape
+def _triangle_box(uv, a, b, c, height, width):
+    """Rows i0..i1 and columns j0..j1 of the pixel centres a triangle's box holds."""
+    xa, ya, xb, yb, xc, yc = uv[a, 0], uv[a, 1], uv[b, 0], uv[b, 1], uv[c, 0], uv[c, 1]
+    j0 = max(0, int(math.ceil(min(xa, xb, xc) - 0.5)))
+    j1 = min(width - 1, int(math.floor(max(xa, xb, xc) - 0.5)))
+    i0 = max(0, int(math.ceil(min(ya, yb, yc) - 0.5)))
+    i1 = min(height - 1, int(math.floor(max(ya, yb, yc) - 0.5)))
+    return i0, i1, j0, j1
+
+
+@nb.njit(cache=True, nogil=True)
+def _rasterize_triangle_ids(simplices, uv, ids):
+    """Write into ``ids`` (H, W) int64 the index of the triangle that covers each pixel
+    centre (COLMAP convention: pixel (i, j) has its centre at (j + 0.5, i + 0.5)); a
+    pixel on an edge shared by two triangles goes to the later one; -1 elsewhere."""
+    H, W = ids.shape
     for t in range(simplices.shape[0]):
-        a, b, c = simplices[t, 0], simplices[t, 1], simplices[t, 2]
-        xa, ya = uv[a, 0], uv[a, 1]
-        xb, yb = uv[b, 0], uv[b, 1]
-        xc, yc = uv[c, 0], uv[c, 1]
-        det = (yb - yc) * (xa - xc) + (xc - xb) * (ya - yc)
+        a, b, c, xa, ya, xb, yb, xc, yc, det = _triangle(simplices, uv, t)
         if det == 0.0:
             continue
-        j0 = max(0, int(math.ceil(min(xa, xb, xc) - 0.5)))
-        j1 = min(W - 1, int(math.floor(max(xa, xb, xc) - 0.5)))
-        i0 = max(0, int(math.ceil(min(ya, yb, yc) - 0.5)))
-        i1 = min(H - 1, int(math.floor(max(ya, yb, yc) - 0.5)))
-        va, vb, vc = values[a], values[b], values[c]
+        i0, i1, j0, j1 = _triangle_box(uv, a, b, c, H, W)
         tol = -1e-12
         for i in range(i0, i1 + 1):
             py = i + 0.5
@@ -116,20 +133,134 @@ def _rasterize_triangles(simplices, uv, values, out):
                 l2 = ((yc - ya) * (px - xc) + (xa - xc) * (py - yc)) / det
                 l3 = 1.0 - l1 - l2
                 if l1 >= tol and l2 >= tol and l3 >= tol:
-                    out[i, j] = l1 * va + l2 * vb + l3 * vc
+                    ids[i, j] = t
 
 
-def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int) -> np.ndarray:
+@nb.njit(cache=True, nogil=True, inline="always")
+def _toward(o, c):
+    """The integer offset one Chebyshev ring nearer the origin on the line to offset o
+    (o at ring c >= 1)."""
+    return int(math.floor(o * (c - 1) / c + 0.5))
+
+
+@nb.njit(cache=True, nogil=True)
+def _edges_from_vertex(lab, inv_texture2, vi, vj, i0, i1, j0, j1, skip2, edge):
+    """For every pixel (i, j) of the box i0..i1 x j0..j1, the square of the largest
+    colour step on the digital line from the vertex's pixel (vi, vj) to it: each pixel's
+    value is the larger of its parent's (the line's pixel one ring nearer the vertex) and
+    the colour difference to its grandparent, divided by the texture level there
+    (``inv_texture2``: its inverse square); steps whose nearer end lies within sqrt(skip2)
+    px of the vertex are left out. Rings are filled outwards, so parents come first.
+    ``edge``: (i1 - i0 + 1, j1 - j0 + 1) float32 output."""
+    R = max(vi - i0, i1 - vi, vj - j0, j1 - vj)
+    edge[vi - i0, vj - j0] = 0.0
+    for r in range(1, R + 1):
+        for side in range(4):
+            # ring r as four runs: top and bottom rows, then left and right columns inside them
+            if side < 2:
+                i = vi - r if side == 0 else vi + r
+                if i < i0 or i > i1:
+                    continue
+                lo, hi = max(vj - r, j0), min(vj + r, j1)
+            else:
+                jj = vj - r if side == 2 else vj + r
+                if jj < j0 or jj > j1:
+                    continue
+                lo, hi = max(vi - r + 1, i0), min(vi + r - 1, i1)
+            for q in range(lo, hi + 1):
+                if side < 2:
+                    j = q
+                else:
+                    i, j = q, jj
+                di, dj = i - vi, j - vj
+                pi, pj = _toward(di, r), _toward(dj, r)
+                if r >= 2:
+                    gi, gj = _toward(pi, r - 1), _toward(pj, r - 1)
+                else:
+                    gi, gj = 0, 0
+                e = edge[pi + vi - i0, pj + vj - j0]
+                if gi * gi + gj * gj >= skip2:
+                    a0 = lab[i, j, 0] - lab[gi + vi, gj + vj, 0]
+                    a1 = lab[i, j, 1] - lab[gi + vi, gj + vj, 1]
+                    a2 = lab[i, j, 2] - lab[gi + vi, gj + vj, 2]
+                    d2 = (a0 * a0 + a1 * a1 + a2 * a2) * inv_texture2[i, j]
+                    if d2 > e:
+                        e = d2
+                edge[i - i0, j - j0] = e
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _interpolate_triangles(ids, simplices, uv, values, flat, lab, inv_texture2, softness, skip, out):
+    """Barycentric blend of each covered pixel's triangle vertices (triangle index in
+    ``ids``): linear in the triangles marked in ``flat``; elsewhere each vertex's weight
+    is scaled by exp(-e / softness), e the largest colour step on the line to it (see
+    :func:`_edges_from_vertex`).
+    Each triangle writes only its own pixels (``ids``), so the result does not depend
+    on the threads' order."""
+    H, W = ids.shape
+    for t in nb.prange(simplices.shape[0]):
+        a, b, c, xa, ya, xb, yb, xc, yc, det = _triangle(simplices, uv, t)
+        if det == 0.0:
+            continue
+        i0, i1, j0, j1 = _triangle_box(uv, a, b, c, H, W)
+        if i1 < i0 or j1 < j0:
+            continue
+        gated = not flat[t]
+        if gated:
+            # the box is widened to hold each vertex's pixel, where its lines start
+            bi0, bi1, bj0, bj1 = i0, i1, j0, j1
+            for v in (a, b, c):
+                bi0, bi1 = min(bi0, int(uv[v, 1])), max(bi1, int(uv[v, 1]))
+                bj0, bj1 = min(bj0, int(uv[v, 0])), max(bj1, int(uv[v, 0]))
+            bi0, bi1, bj0, bj1 = max(bi0, 0), min(bi1, H - 1), max(bj0, 0), min(bj1, W - 1)
+            edges = np.empty((3, bi1 - bi0 + 1, bj1 - bj0 + 1), dtype=np.float32)
+            for k in range(3):
+                v = simplices[t, k]
+                vi, vj = min(max(int(uv[v, 1]), 0), H - 1), min(max(int(uv[v, 0]), 0), W - 1)
+                _edges_from_vertex(lab, inv_texture2, vi, vj, bi0, bi1, bj0, bj1, skip * skip, edges[k])
+        for i in range(i0, i1 + 1):
+            py = i + 0.5
+            for j in range(j0, j1 + 1):
+                if ids[i, j] != t:
+                    continue
+                px = j + 0.5
+                l1 = ((yb - yc) * (px - xc) + (xc - xb) * (py - yc)) / det
+                l2 = ((yc - ya) * (px - xc) + (xa - xc) * (py - yc)) / det
+                l3 = 1.0 - l1 - l2
+                if not gated:
+                    out[i, j] = l1 * values[a] + l2 * values[b] + l3 * values[c]
+                    continue
+                w1 = max(l1, 0.0) * math.exp(-math.sqrt(edges[0, i - bi0, j - bj0]) / softness) + 1e-12
+                w2 = max(l2, 0.0) * math.exp(-math.sqrt(edges[1, i - bi0, j - bj0]) / softness) + 1e-12
+                w3 = max(l3, 0.0) * math.exp(-math.sqrt(edges[2, i - bi0, j - bj0]) / softness) + 1e-12
+                out[i, j] = (w1 * values[a] + w2 * values[b] + w3 * values[c]) / (w1 + w2 + w3)
+
+
+def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width: int,
+                         image: np.ndarray | None = None, edge_softness: float = 0.0) -> np.ndarray:
     """Piecewise-linear interpolation over the Delaunay triangulation of ``uv``.
 
     The triangles are rasterised (numba): each pixel centre inside a triangle takes the
-    barycentric blend of its vertices' values.
+    barycentric blend of its vertices' values. With an ``image`` and ``edge_softness``
+    > 0 the blend is edge-aware: each vertex's barycentric weight is multiplied by
+    exp(-e / edge_softness), where e is the largest colour step on the straight
+    segment from the pixel to the vertex (CIELAB, 8-bit scale, image blurred with
+    sigma 1.5 px, samples every 2 px, the last 4 px before the vertex left out, as SfM
+    points sit on corners), each step divided by 1 + t / 4, t the median colour
+    gradient in the 15x15 px window around it (computed at half resolution) (so texture on one surface does not count as
+    the edge between two). A vertex behind an image edge (another surface) then hardly
+    counts; on a plain surface all three weigh as in linear interpolation. Triangles
+    whose vertex values lie within 2% of each other are interpolated linearly (gating
+    could move them by 2% at most).
 
     Parameters
     ----------
     uv : (N, 2) pixel coordinates (COLMAP convention) of the samples.
     values : (N,) sample values.
     height, width : output size in pixels.
+    image : (height, width, 3) uint8 RGB, or None.
+    edge_softness : colour step (CIELAB units, 8-bit scale) that divides a vertex's
+        weight by e; 0 = plain linear interpolation.
 
     Returns
     -------
@@ -146,21 +277,51 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
         tri = Delaunay(uv)
     except QhullError:  # all points on one line
         return out
-    _rasterize_triangles(np.ascontiguousarray(tri.simplices, dtype=np.int64), uv,
-                         np.ascontiguousarray(values, dtype=np.float64), out)
+    simplices = np.ascontiguousarray(tri.simplices, dtype=np.int64)
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    ids = np.full((height, width), -1, dtype=np.int64)
+    _rasterize_triangle_ids(simplices, uv, ids)
+    if image is None or not edge_softness > 0:
+        every = np.ones(len(simplices), dtype=bool)
+        _interpolate_triangles(ids, simplices, uv, values, every, np.zeros((1, 1, 3), np.float32),
+                               np.ones((1, 1), np.float32), 1.0, 0.0, out)
+        return out
+    import cv2
+
+    if image.shape[:2] != (height, width):
+        raise ValueError(f"planar interpolation: image {image.shape[:2]} and output ({height}, {width}) differ")
+    lab = cv2.GaussianBlur(cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2LAB)
+                           .astype(np.float32), (0, 0), 1.5)
+    # texture level: the median colour gradient (per 2 px) in a window of about 15x15 px,
+    # at half resolution (a lone edge leaves it low, texture does not); a step counts
+    # 1 / (1 + level / 4) of its size, so the texture on one surface does not read as
+    # the edge between two
+    half = cv2.resize(lab, ((width + 1) // 2, (height + 1) // 2), interpolation=cv2.INTER_AREA)
+    gx = cv2.Sobel(half, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(half, cv2.CV_32F, 0, 1, ksize=3)
+    gradient = np.clip(0.25 * np.sqrt((gx * gx + gy * gy).sum(axis=2)), 0, 255).astype(np.uint8)
+    level = cv2.resize(cv2.medianBlur(gradient, 7), (width, height), interpolation=cv2.INTER_LINEAR)
+    texture = 1.0 + level.astype(np.float32) / 4.0
+    # a triangle whose vertex values lie within 2% is blended linearly: gating could
+    # move its pixels by 2% at most, and it spares most of the walks
+    corner = values[simplices]
+    flat = corner.max(axis=1) <= 1.02 * corner.min(axis=1)
+    _interpolate_triangles(ids, simplices, uv, values, flat, lab, 1.0 / (texture * texture),
+                           float(edge_softness), 4.0, out)
     return out
 
 
 class PlanarPrior:
     """The embedded default prior: piecewise-planar completion of the sparse depth.
 
-    Needs no model file. The sparse depth is interpolated linearly in depth over the
-    Delaunay triangulation of the observed pixels. Pixels outside the triangulation
-    take the nearest observed value, up to ``max_extrapolation`` (a fraction of the
-    image diagonal) beyond it; farther pixels are invalid.
+    Needs no model file. The sparse depth is interpolated in depth over the Delaunay
+    triangulation of the observed pixels, linearly or, with ``edge_softness`` > 0,
+    edge-aware (a triangle's vertex behind an image edge hardly counts, see
+    :func:`planar_interpolation`). Pixels outside the triangulation take the nearest
+    observed value, up to ``max_extrapolation`` (a fraction of the image diagonal)
+    beyond it; farther pixels are invalid.
 
-    Inside the triangulation this *is* linear interpolation, so an alignment has
-    nothing to correct there; the prior's contribution is the short extrapolation band.
+    The result passes through the sparse depth, so an alignment has nothing to correct.
     Interpolating in depth (rather than in log depth or disparity) keeps grazing
     surfaces, such as a floor seen at a low angle, from being pulled towards the
     foreground across depth edges; the variants that measured worse are listed in
@@ -170,21 +331,26 @@ class PlanarPrior:
     ----------
     max_extrapolation : how far beyond the triangulation the nearest value is used,
         as a fraction of the image diagonal (inf = everywhere).
+    edge_softness : image-edge gating of the interpolation (see
+        :func:`planar_interpolation`), CIELAB units on the 8-bit scale; 0 = plain linear.
     """
 
     name = "planar"
 
-    def __init__(self, max_extrapolation: float = 0.03):
+    def __init__(self, max_extrapolation: float = 0.03, edge_softness: float = EDGE_SOFTNESS):
         if not max_extrapolation >= 0:
             raise ValueError(f"max_extrapolation must be >= 0, got {max_extrapolation}")
+        if not edge_softness >= 0:
+            raise ValueError(f"edge_softness must be >= 0, got {edge_softness}")
         self.max_extrapolation = max_extrapolation
+        self.edge_softness = edge_softness
 
     def predict(self, image: np.ndarray, sparse_depth: np.ndarray) -> PriorOutput:
         """Dense relative (here: already metric) depth of one view.
 
         Parameters
         ----------
-        image : (H, W, 3) uint8 RGB (unused: the planar prior looks at the depth only).
+        image : (H, W, 3) uint8 RGB (for the edge gating; None = plain linear interpolation).
         sparse_depth : (H, W) camera z, 0 = no observation.
 
         Returns
@@ -200,7 +366,9 @@ class PlanarPrior:
         values = np.zeros((H, W))
         values[known] = sparse_depth[known]
         uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
-        dense = planar_interpolation(uv, values[rows, cols], H, W)
+        if image is not None and np.asarray(image).shape[:2] != (H, W):
+            raise ValueError(f"planar prior: image {np.asarray(image).shape[:2]} and sparse depth {(H, W)} differ")
+        dense = planar_interpolation(uv, values[rows, cols], H, W, image=image, edge_softness=self.edge_softness)
         miss = ~np.isfinite(dense)
         valid = np.ones((H, W), dtype=bool)
         if miss.any():

@@ -113,3 +113,76 @@ def test_planar_extrapolation_option_sets_the_prior_band():
         np.testing.assert_allclose(out.values[out.valid], 3.0)
     with pytest.raises(ConfigError, match="planar_extrapolation"):
         DensifyConfig.from_preset("default", planar_extrapolation=-0.5)
+
+
+def _two_surfaces(H=120, W=160, edge=65):
+    """A bright near box (columns < ``edge``, depth 2) in front of a dark wall (depth 5),
+    with sparse samples on a grid that puts triangles across the edge."""
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    gt = np.where(u < edge, 2.0, 5.0)
+    image = np.where((u < edge)[..., None], 200, 40).astype(np.uint8).repeat(3, axis=2)
+    sparse = np.zeros((H, W))
+    sparse[5::22, 5::17] = gt[5::22, 5::17]
+    return gt, image, sparse, u
+
+
+def test_edge_gated_interpolation_keeps_each_surface_behind_an_image_edge():
+    from sfm_densify.priors import planar_interpolation
+
+    gt, image, sparse, u = _two_surfaces()
+    H, W = gt.shape
+    rows, cols = np.nonzero(sparse)
+    uv = np.stack([cols + 0.5, rows + 0.5], 1)
+    linear = planar_interpolation(uv, sparse[rows, cols], H, W)
+    gated = planar_interpolation(uv, sparse[rows, cols], H, W, image=image, edge_softness=3.0)
+    np.testing.assert_array_equal(np.isnan(gated), np.isnan(linear))
+    inside = ~np.isnan(linear)
+    # the columns between the last samples left of the edge (56) and the first right of it (73)
+    gap = inside & (u > 56.5) & (u < 73.5)
+    lin_err = np.abs(linear - gt)[gap]
+    gated_err = np.abs(gated - gt)[gap]
+    assert np.median(lin_err) > 0.7  # linear interpolation bridges the two depths (2 and 5)
+    # most pixels take their own surface; the rest are within a few pixels of the edge
+    assert np.median(gated_err) < 0.05 and gated_err.mean() < 0.2 * lin_err.mean()
+    # away from the edge, on one surface, it is linear interpolation (exact here)
+    away = inside & (np.abs(u - 65) > 12)
+    np.testing.assert_allclose(gated[away], gt[away], atol=1e-9)
+
+
+def test_edge_gated_interpolation_is_linear_on_a_plain_image():
+    from sfm_densify.priors import planar_interpolation
+
+    H, W = 90, 120
+    rng = np.random.default_rng(3)
+    uv = rng.uniform([0, 0], [W, H], (60, 2))
+    values = rng.uniform(1.0, 10.0, 60)
+    plain = np.full((H, W, 3), 128, np.uint8)
+    linear = planar_interpolation(uv, values, H, W)
+    gated = planar_interpolation(uv, values, H, W, image=plain, edge_softness=3.0)
+    np.testing.assert_array_equal(np.isnan(gated), np.isnan(linear))
+    m = ~np.isnan(linear)
+    np.testing.assert_allclose(gated[m], linear[m], rtol=1e-9)
+    with pytest.raises(ValueError, match="image"):
+        planar_interpolation(uv, values, H, W, image=plain[:-1], edge_softness=3.0)
+
+
+def test_planar_edge_softness_option_reaches_the_prior():
+    from sfm_densify.config import DensifyConfig
+    from sfm_densify.errors import ConfigError
+    from sfm_densify.pipeline import make_prior
+
+    gt, image, sparse, u = _two_surfaces()
+    gap = (u > 56.5) & (u < 73.5) & (np.arange(gt.shape[0])[:, None] < 93)
+    errs = {}
+    for softness in (0.0, 3.0):
+        prior = make_prior(DensifyConfig.from_preset("fast", planar_edge_softness=softness).resolved())
+        assert prior.edge_softness == softness
+        errs[softness] = np.abs(prior.predict(image, sparse).values - gt)[gap].mean()
+    assert errs[0.0] > 0.7 and errs[3.0] < 0.2 * errs[0.0]
+    # the presets: edge-aware in fast, plain linear in default
+    assert make_prior(DensifyConfig.from_preset("fast").resolved()).edge_softness == 5.0
+    assert make_prior(DensifyConfig.from_preset("default").resolved()).edge_softness == 0.0
+    with pytest.raises(ConfigError, match="planar_edge_softness"):
+        DensifyConfig.from_preset("default", planar_edge_softness=-1)
+    with pytest.raises(ValueError, match="edge_softness"):
+        PlanarPrior(edge_softness=-1)
