@@ -31,6 +31,8 @@ logger = logging.getLogger(__name__)
 
 #: Default image-edge softness of the planar prior (CIELAB units, 8-bit scale).
 EDGE_SOFTNESS = 5.0
+#: Side of the window (pixels at half resolution) of the planar prior's texture level.
+TEXTURE_WINDOW = 15
 
 PriorKind = Literal["depth", "disparity"]
 
@@ -148,9 +150,10 @@ def _edges_from_vertex(lab, inv_texture2, vi, vj, i0, i1, j0, j1, skip2, edge):
     """For every pixel (i, j) of the box i0..i1 x j0..j1, the square of the largest
     colour step on the digital line from the vertex's pixel (vi, vj) to it: each pixel's
     value is the larger of its parent's (the line's pixel one ring nearer the vertex) and
-    the colour difference to its grandparent, divided by the texture level there
-    (``inv_texture2``: its inverse square); steps whose nearer end lies within sqrt(skip2)
-    px of the vertex are left out. Rings are filled outwards, so parents come first.
+    the colour difference to its grandparent, scaled to a 2 px step (the two rings span
+    2 to 2.8 px, by direction) and divided by the texture level there (``inv_texture2``:
+    its inverse square); steps whose nearer end lies within sqrt(skip2) px of the vertex
+    are left out. Rings are filled outwards, so parents come first.
     ``edge``: (i1 - i0 + 1, j1 - j0 + 1) float32 output."""
     R = max(vi - i0, i1 - vi, vj - j0, j1 - vj)
     edge[vi - i0, vj - j0] = 0.0
@@ -183,7 +186,9 @@ def _edges_from_vertex(lab, inv_texture2, vi, vj, i0, i1, j0, j1, skip2, edge):
                     a0 = lab[i, j, 0] - lab[gi + vi, gj + vj, 0]
                     a1 = lab[i, j, 1] - lab[gi + vi, gj + vj, 1]
                     a2 = lab[i, j, 2] - lab[gi + vi, gj + vj, 2]
-                    d2 = (a0 * a0 + a1 * a1 + a2 * a2) * inv_texture2[i, j]
+                    # per 2 px of line: the step to the grandparent spans 2 to 2.8 px
+                    span2 = (di - gi) * (di - gi) + (dj - gj) * (dj - gj)
+                    d2 = (a0 * a0 + a1 * a1 + a2 * a2) * inv_texture2[i, j] * (4.0 / span2)
                     if d2 > e:
                         e = d2
                 edge[i - i0, j - j0] = e
@@ -230,9 +235,14 @@ def _interpolate_triangles(ids, simplices, uv, values, flat, lab, inv_texture2, 
                 if not gated:
                     out[i, j] = l1 * values[a] + l2 * values[b] + l3 * values[c]
                     continue
-                w1 = max(l1, 0.0) * math.exp(-math.sqrt(edges[0, i - bi0, j - bj0]) / softness) + 1e-12
-                w2 = max(l2, 0.0) * math.exp(-math.sqrt(edges[1, i - bi0, j - bj0]) / softness) + 1e-12
-                w3 = max(l3, 0.0) * math.exp(-math.sqrt(edges[2, i - bi0, j - bj0]) / softness) + 1e-12
+                e1 = math.sqrt(edges[0, i - bi0, j - bj0])
+                e2 = math.sqrt(edges[1, i - bi0, j - bj0])
+                e3 = math.sqrt(edges[2, i - bi0, j - bj0])
+                # relative to the least-gated vertex, so that no weight underflows
+                e0 = min(e1, e2, e3)
+                w1 = max(l1, 0.0) * math.exp((e0 - e1) / softness) + 1e-12
+                w2 = max(l2, 0.0) * math.exp((e0 - e2) / softness) + 1e-12
+                w3 = max(l3, 0.0) * math.exp((e0 - e3) / softness) + 1e-12
                 out[i, j] = (w1 * values[a] + w2 * values[b] + w3 * values[c]) / (w1 + w2 + w3)
 
 
@@ -245,9 +255,9 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     > 0 the blend is edge-aware: each vertex's barycentric weight is multiplied by
     exp(-e / edge_softness), where e is the largest colour step on the straight
     segment from the pixel to the vertex (CIELAB, 8-bit scale, image blurred with
-    sigma 1.5 px, samples every 2 px, the last 4 px before the vertex left out, as SfM
+    sigma 1.5 px, steps of 2 px along the line, the last 4 px before the vertex left out, as SfM
     points sit on corners), each step divided by 1 + t / 4, t the median colour
-    gradient in the 15x15 px window around it (computed at half resolution) (so texture on one surface does not count as
+    gradient in the 22x22 px window around it (computed at half resolution) (so texture on one surface does not count as
     the edge between two). A vertex behind an image edge (another surface) then hardly
     counts; on a plain surface all three weigh as in linear interpolation. Triangles
     whose vertex values lie within 2% of each other are interpolated linearly (gating
@@ -292,7 +302,7 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
         raise ValueError(f"planar interpolation: image {image.shape[:2]} and output ({height}, {width}) differ")
     lab = cv2.GaussianBlur(cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2LAB)
                            .astype(np.float32), (0, 0), 1.5)
-    # texture level: the median colour gradient (per 2 px) in a window of about 15x15 px,
+    # texture level: the median colour gradient (per 4 px) in a window of about 22x22 px,
     # at half resolution (a lone edge leaves it low, texture does not); a step counts
     # 1 / (1 + level / 4) of its size, so the texture on one surface does not read as
     # the edge between two
@@ -300,7 +310,7 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     gx = cv2.Sobel(half, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(half, cv2.CV_32F, 0, 1, ksize=3)
     gradient = np.clip(0.25 * np.sqrt((gx * gx + gy * gy).sum(axis=2)), 0, 255).astype(np.uint8)
-    level = cv2.resize(cv2.medianBlur(gradient, 7), (width, height), interpolation=cv2.INTER_LINEAR)
+    level = cv2.resize(cv2.medianBlur(gradient, TEXTURE_WINDOW), (width, height), interpolation=cv2.INTER_LINEAR)
     texture = 1.0 + level.astype(np.float32) / 4.0
     # a triangle whose vertex values lie within 2% is blended linearly: gating could
     # move its pixels by 2% at most, and it spares most of the walks

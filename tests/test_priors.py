@@ -186,3 +186,92 @@ def test_planar_edge_softness_option_reaches_the_prior():
         DensifyConfig.from_preset("default", planar_edge_softness=-1)
     with pytest.raises(ValueError, match="edge_softness"):
         PlanarPrior(edge_softness=-1)
+
+
+def _edges_by_rule(lab, inv_texture2, vi, vj, i, j, skip2):
+    """The edge rule of ``_edges_from_vertex`` for one pixel, by recursion over parents."""
+    from sfm_densify.priors import _toward
+
+    di, dj = i - vi, j - vj
+    r = max(abs(di), abs(dj))
+    if r == 0:
+        return 0.0
+    pi, pj = _toward(di, r), _toward(dj, r)
+    gi, gj = (_toward(pi, r - 1), _toward(pj, r - 1)) if r >= 2 else (0, 0)
+    e = _edges_by_rule(lab, inv_texture2, vi, vj, vi + pi, vj + pj, skip2)
+    if gi * gi + gj * gj >= skip2:
+        d = lab[i, j].astype(np.float64) - lab[vi + gi, vj + gj]
+        span2 = (di - gi) ** 2 + (dj - gj) ** 2
+        e = max(e, float(d @ d) * inv_texture2[i, j] * 4.0 / span2)
+    return e
+
+
+def test_edge_walk_follows_its_rule_over_the_whole_box():
+    from sfm_densify.priors import _edges_from_vertex
+
+    rng = np.random.default_rng(5)
+    H, W = 30, 40
+    lab = rng.uniform(0, 255, (H, W, 3)).astype(np.float32)
+    inv_texture2 = rng.uniform(0.1, 1.0, (H, W)).astype(np.float32)
+    for _ in range(20):
+        i0, j0 = rng.integers(0, 10), rng.integers(0, 15)
+        i1, j1 = rng.integers(i0, H), rng.integers(j0, W)
+        vi, vj = rng.integers(i0, i1 + 1), rng.integers(j0, j1 + 1)  # corners and borders included
+        edge = np.full((i1 - i0 + 1, j1 - j0 + 1), -1.0, np.float32)
+        _edges_from_vertex(lab, inv_texture2, vi, vj, i0, i1, j0, j1, 16.0, edge)
+        ref = np.array([[_edges_by_rule(lab, inv_texture2, vi, vj, i, j, 16.0) for j in range(j0, j1 + 1)]
+                        for i in range(i0, i1 + 1)])
+        np.testing.assert_allclose(edge, ref, rtol=1e-5)
+
+
+def test_edge_gating_does_not_depend_on_the_edge_direction_or_underflow():
+    """A box before a wall split along a diagonal line does as well as along a column, at
+    the shipped softness, and a pixel behind strong edges towards all three vertices
+    takes the least-gated one's value (no weight underflows)."""
+    from sfm_densify.priors import EDGE_SOFTNESS, planar_interpolation
+
+    H, W = 120, 160
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    errs = {}
+    for name, side in (("column", lambda x, y: x - 65), ("diagonal", lambda x, y: (x + y - 125) / np.sqrt(2))):
+        rng = np.random.default_rng(2)
+        near = side(u, v) < 0
+        gt = np.where(near, 2.0, 5.0)
+        image = np.where(near[..., None], 200, 40).astype(np.uint8).repeat(3, axis=2)
+        uv = np.floor(rng.uniform([0, 0], [W, H], (80, 2))) + 0.5
+        uv = uv[np.abs(side(uv[:, 0], uv[:, 1])) > 6]  # SfM points off the edge (4 px are skipped)
+        depth = np.where(side(uv[:, 0], uv[:, 1]) < 0, 2.0, 5.0)
+        linear = planar_interpolation(uv, depth, H, W)
+        gated = planar_interpolation(uv, depth, H, W, image=image, edge_softness=EDGE_SOFTNESS)
+        band = ~np.isnan(linear) & (np.abs(linear - gt) > 0.1)  # where linear interpolation smears
+        errs[name] = (np.abs(linear - gt)[band].mean(), np.abs(gated - gt)[band].mean())
+    for lin_err, gated_err in errs.values():
+        assert lin_err > 0.8 and gated_err < 0.05 * lin_err
+    assert errs["diagonal"][1] < 2.0 * errs["column"][1]
+    # one pixel ringed by a white line: all three vertices lie behind it, the first one
+    # least (its line crosses the ring where it is thinnest on the pixel grid). At a small
+    # softness every exp(-e / softness) is below 1e-30; taken relative to the least-gated
+    # vertex, the weights still single that vertex out, where absolute ones all fell to
+    # the same floor and gave the plain mean of the three (2.0)
+    N = 161
+    image = np.zeros((N, N, 3), np.uint8)
+    yy, xx = np.mgrid[0:N, 0:N]
+    image[np.abs(np.hypot(yy - 50, xx - 50) - 25) < 1.5] = 255
+    uv = np.array([[0.5, 0.5], [160.5, 0.5], [0.5, 160.5]])
+    values = np.array([1.0, 2.0, 3.0])
+    assert abs(planar_interpolation(uv, values, N, N)[50, 50] - 1.9375) < 1e-9
+    gated = planar_interpolation(uv, values, N, N, image=image, edge_softness=0.5)
+    assert abs(gated[50, 50] - 1.0) < 1e-3
+
+
+def test_triangles_within_two_percent_stay_linear():
+    from sfm_densify.priors import planar_interpolation
+
+    H, W = 60, 80
+    uv = np.array([[0.5, 0.5], [79.5, 0.5], [0.5, 59.5], [79.5, 59.5]])
+    image = np.zeros((H, W, 3), np.uint8)
+    image[:, 40:] = 255  # a strong edge through every triangle
+    values = np.array([3.0, 3.05, 3.02, 3.06])  # within 2% of each other
+    gated = planar_interpolation(uv, values, H, W, image=image, edge_softness=5.0)
+    linear = planar_interpolation(uv, values, H, W)
+    np.testing.assert_array_equal(gated, linear)

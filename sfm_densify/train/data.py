@@ -150,11 +150,12 @@ def draw_sparse(image: Optional[np.ndarray], depth: np.ndarray, K: np.ndarray, r
 
 def coarse_depth(image: np.ndarray, sparse: np.ndarray) -> np.ndarray:
     """The pipeline's coarse depth for a frame: embedded planar prior + Poisson alignment
-    (as :func:`sfm_densify.pipeline.densify_view` makes it with the default options)."""
+    (as :func:`sfm_densify.pipeline.densify_view` makes it with the default preset: the
+    prior's plain linear interpolation, as the shipped LDCM-small was trained)."""
     from ..align import poisson_align
     from ..priors import PlanarPrior, relative_depth_from_prior
 
-    prior = PlanarPrior().predict(image, sparse)
+    prior = PlanarPrior(edge_softness=0.0).predict(image, sparse)
     weights = (sparse > 0).astype(np.float32)
     rel, valid = relative_depth_from_prior(prior, sparse, weights)
     return poisson_align(rel, sparse, weights=weights, valid=valid).astype(np.float32)
