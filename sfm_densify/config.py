@@ -162,7 +162,7 @@ class DepthConfig(_Section):
     planar_edge_softness: float = option(
         5.0, "Planar prior: edge-aware interpolation. Inside each triangle of SfM points, a point's "
               "weight is divided by e for every this much colour step (the largest on the straight "
-              "line from the pixel to the point, each step divided by 1 + a quarter of the median "
+              "line from the pixel to the point, each step divided by 1 + half the median "
               "gradient around it, so texture counts little), so a point behind an image edge, on "
               "another surface, hardly counts. 0 = plain linear interpolation (the default preset, "
               "whose multi-view stage finds the edges; 5 in fast).",

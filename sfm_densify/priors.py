@@ -256,7 +256,7 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     exp(-e / edge_softness), where e is the largest colour step on the straight
     segment from the pixel to the vertex (CIELAB, 8-bit scale, image blurred with
     sigma 1.5 px, steps of 2 px along the line, the last 4 px before the vertex left out, as SfM
-    points sit on corners), each step divided by 1 + t / 4, t the median colour
+    points sit on corners), each step divided by 1 + t / 2, t the median colour
     gradient in the 22x22 px window around it (computed at half resolution) (so texture on one surface does not count as
     the edge between two). A vertex behind an image edge (another surface) then hardly
     counts; on a plain surface all three weigh as in linear interpolation. Triangles
@@ -304,14 +304,14 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
                            .astype(np.float32), (0, 0), 1.5)
     # texture level: the median colour gradient (per 4 px) in a window of about 22x22 px,
     # at half resolution (a lone edge leaves it low, texture does not); a step counts
-    # 1 / (1 + level / 4) of its size, so the texture on one surface does not read as
+    # 1 / (1 + level / 2) of its size, so the texture on one surface does not read as
     # the edge between two
     half = cv2.resize(lab, ((width + 1) // 2, (height + 1) // 2), interpolation=cv2.INTER_AREA)
     gx = cv2.Sobel(half, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(half, cv2.CV_32F, 0, 1, ksize=3)
     gradient = np.clip(0.25 * np.sqrt((gx * gx + gy * gy).sum(axis=2)), 0, 255).astype(np.uint8)
     level = cv2.resize(cv2.medianBlur(gradient, TEXTURE_WINDOW), (width, height), interpolation=cv2.INTER_LINEAR)
-    texture = 1.0 + level.astype(np.float32) / 4.0
+    texture = 1.0 + level.astype(np.float32) / 2.0
     # a triangle whose vertex values lie within 2% is blended linearly: gating could
     # move its pixels by 2% at most, and it spares most of the walks
     corner = values[simplices]
