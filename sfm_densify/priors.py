@@ -198,8 +198,8 @@ def _edges_from_vertex(lab, inv_texture2, vi, vj, i0, i1, j0, j1, skip2, edge):
 def _interpolate_triangles(ids, simplices, uv, values, flat, lab, inv_texture2, softness, skip, out):
     """Barycentric blend of each covered pixel's triangle vertices (triangle index in
     ``ids``): linear in the triangles marked in ``flat``; elsewhere each vertex's weight
-    is scaled by exp(-e / softness), e the largest colour step on the line to it (see
-    :func:`_edges_from_vertex`).
+    is scaled by exp(-(e - e_min) / softness), e the largest colour step on the line to
+    it (see :func:`_edges_from_vertex`), e_min the smallest of the three.
     Each triangle writes only its own pixels (``ids``), so the result does not depend
     on the threads' order."""
     H, W = ids.shape
@@ -253,15 +253,16 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     The triangles are rasterised (numba): each pixel centre inside a triangle takes the
     barycentric blend of its vertices' values. With an ``image`` and ``edge_softness``
     > 0 the blend is edge-aware: each vertex's barycentric weight is multiplied by
-    exp(-e / edge_softness), where e is the largest colour step on the straight
-    segment from the pixel to the vertex (CIELAB, 8-bit scale, image blurred with
-    sigma 1.5 px, steps of 2 px along the line, the last 4 px before the vertex left out, as SfM
-    points sit on corners), each step divided by 1 + t / 2, t the median colour
-    gradient in the 22x22 px window around it (computed at half resolution) (so texture on one surface does not count as
-    the edge between two). A vertex behind an image edge (another surface) then hardly
-    counts; on a plain surface all three weigh as in linear interpolation. Triangles
-    whose vertex values lie within 2% of each other are interpolated linearly (gating
-    could move them by 2% at most).
+    exp(-(e - e_min) / edge_softness). e is the largest colour step on the digital line
+    from the pixel to the vertex (CIELAB, 8-bit scale, image blurred with sigma 1.5 px,
+    steps scaled to 2 px, the last 4 px before the vertex left out, as SfM points sit
+    on corners), each step divided by 1 + t / 2, t the median colour gradient in the
+    window of about 30 px around it (computed at half resolution), so that texture on
+    one surface does not count as the edge between two; e_min is the smallest of the
+    three. A vertex behind an image edge (another surface) then hardly counts; on a
+    plain surface all three weigh as in linear interpolation. Triangles whose vertex
+    values lie within 2% of each other are interpolated linearly (gating could move
+    them by 2% at most).
 
     Parameters
     ----------
@@ -302,7 +303,7 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
         raise ValueError(f"planar interpolation: image {image.shape[:2]} and output ({height}, {width}) differ")
     lab = cv2.GaussianBlur(cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2LAB)
                            .astype(np.float32), (0, 0), 1.5)
-    # texture level: the median colour gradient (per 4 px) in a window of about 22x22 px,
+    # texture level: the median colour gradient (per 4 px) in a window of about 30x30 px,
     # at half resolution (a lone edge leaves it low, texture does not); a step counts
     # 1 / (1 + level / 2) of its size, so the texture on one surface does not read as
     # the edge between two
@@ -313,7 +314,7 @@ def planar_interpolation(uv: np.ndarray, values: np.ndarray, height: int, width:
     level = cv2.resize(cv2.medianBlur(gradient, TEXTURE_WINDOW), (width, height), interpolation=cv2.INTER_LINEAR)
     texture = 1.0 + level.astype(np.float32) / 2.0
     # a triangle whose vertex values lie within 2% is blended linearly: gating could
-    # move its pixels by 2% at most, and it spares most of the walks
+    # move its pixels by 2% at most, and it spares the walks
     corner = values[simplices]
     flat = corner.max(axis=1) <= 1.02 * corner.min(axis=1)
     _interpolate_triangles(ids, simplices, uv, values, flat, lab, 1.0 / (texture * texture),
