@@ -105,9 +105,8 @@ def _triangle(simplices, uv, t):
 
 
 @nb.njit(cache=True, nogil=True)
-def _triangle_box(uv, a, b, c, height, width):
+def _triangle_box(xa, ya, xb, yb, xc, yc, height, width):
     """Rows i0..i1 and columns j0..j1 of the pixel centres a triangle's box holds."""
-    xa, ya, xb, yb, xc, yc = uv[a, 0], uv[a, 1], uv[b, 0], uv[b, 1], uv[c, 0], uv[c, 1]
     j0 = max(0, int(math.ceil(min(xa, xb, xc) - 0.5)))
     j1 = min(width - 1, int(math.floor(max(xa, xb, xc) - 0.5)))
     i0 = max(0, int(math.ceil(min(ya, yb, yc) - 0.5)))
@@ -125,7 +124,7 @@ def _rasterize_triangle_ids(simplices, uv, ids):
         a, b, c, xa, ya, xb, yb, xc, yc, det = _triangle(simplices, uv, t)
         if det == 0.0:
             continue
-        i0, i1, j0, j1 = _triangle_box(uv, a, b, c, H, W)
+        i0, i1, j0, j1 = _triangle_box(xa, ya, xb, yb, xc, yc, H, W)
         tol = -1e-12
         for i in range(i0, i1 + 1):
             py = i + 0.5
@@ -207,7 +206,7 @@ def _interpolate_triangles(ids, simplices, uv, values, flat, lab, inv_texture2, 
         a, b, c, xa, ya, xb, yb, xc, yc, det = _triangle(simplices, uv, t)
         if det == 0.0:
             continue
-        i0, i1, j0, j1 = _triangle_box(uv, a, b, c, H, W)
+        i0, i1, j0, j1 = _triangle_box(xa, ya, xb, yb, xc, yc, H, W)
         if i1 < i0 or j1 < j0:
             continue
         gated = not flat[t]
