@@ -123,6 +123,13 @@ class MultiViewParams:
         from the current depth by more than ``plane_min_change`` and at most
         ``plane_max_change`` (both in log depth; 0.75 is a factor 2.1); each must beat the
         kept hypothesis by ``plane_margin``. The view planes likewise.
+    long_range_passes, long_range_shifts, long_range_window, poor_ncc, long_range_min_ncc, long_range_gain :
+        after the first round, ``long_range_passes`` passes of long-range propagation
+        (:func:`propagate_to_poor_matches`): a pixel whose current depth matches poorly
+        (NCC under ``poor_ncc`` in a textured ``long_range_window`` window) takes the
+        depth of the pixel ``long_range_shifts`` pixels away (working resolution; up,
+        down, left, right) whose depth matches it with an NCC of at least
+        ``long_range_min_ncc`` and a cost lower by ``long_range_gain`` (0 passes: off).
     view_planes, view_plane_share : at most ``view_planes`` planes fitted to the plane
         sweep's accepted depths of the view (:func:`view_planes`), each with at least
         ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
@@ -163,12 +170,20 @@ class MultiViewParams:
     few_sources_penalty: float = 0.2
     view_planes: int = 5
     view_plane_share: float = 0.05
+    long_range_passes: int = 2
+    long_range_shifts: tuple = (4, 12, 32)
+    long_range_window: int = 5
+    poor_ncc: float = 0.5
+    long_range_min_ncc: float = 0.7
+    long_range_gain: float = 0.2
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
         if len({len(t) for t in per_round}) != 1:
             raise ValueError("round_scales, round_shifts, round_directions and round_windows must give one entry "
                              f"per search round, got {[len(t) for t in per_round]} entries")
+        if self.long_range_window < 3 or self.long_range_window % 2 == 0:
+            raise ValueError(f"long_range_window must be odd and at least 3, got {self.long_range_window}")
         for n in tuple(self.round_directions) + (self.sfm_directions,):
             if n not in (4, 8):
                 raise ValueError(f"shift directions must be 4 or 8, got {n}")
@@ -747,7 +762,9 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
             extra: tuple = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Winner-take-all over hypothesis maps built from the current estimate, one round per
     entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
-    first round too, each to beat the kept hypothesis by its own margin."""
+    first round too, each to beat the kept hypothesis by its own margin. The long-range
+    propagation (:func:`propagate_to_poor_matches`) runs after the first round, so that
+    the later rounds refine what it brings."""
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
@@ -771,10 +788,63 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
             _select(cost, ncc, hyp, prior, params.prior_weight, 1.0 - params.min_ncc, margin, best_cost,
                     best_depth, best_ncc)
         current = best_depth
+        if r == 0 and params.long_range_passes:
+            current = propagate_to_poor_matches(level, current, params)
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
+
+
+def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
+    """Long-range propagation, only into pixels whose depth the images refute.
+
+    A pixel is poorly matched where its window (``params.long_range_window``) is textured
+    and its NCC under the current depth is below ``params.poor_ncc``: a surface that
+    interpolation gave another surface's depth (a box without SfM points of its own
+    behind the points of the wall), which the search's short shifts and small scales
+    cannot leave. Such a pixel takes the depth of the pixel 4, 12 or 32 px away (the
+    ``params.long_range_shifts``, up, down, left and right) whose depth gives it an NCC
+    of at least ``params.long_range_min_ncc`` and a cost lower by
+    ``params.long_range_gain``, the lowest of those; ``params.long_range_passes`` passes
+    carry a depth across a surface. Well-matched pixels keep their depth: long-range
+    shifts open to every pixel matched the repeated bricks of the lund facades 30-60 px
+    away (see the README).
+
+    Parameters
+    ----------
+    level : the working resolution's :class:`_Level`.
+    current : (h, w) float32 depth at that resolution, 0 = none.
+
+    Returns
+    -------
+    (h, w) float32 depth.
+    """
+    level.set_window(params.long_range_window)
+    h, w = level.h, level.w
+    cost = np.empty((h, w), np.float32)
+    shifted_cost = np.empty((h, w), np.float32)
+    ncc = np.empty((h, w), np.float32)
+    textured = np.empty((h, w), np.bool_)
+    max_cost = np.float32(1.0 - params.long_range_min_ncc)
+    valid = current > 0
+    for _ in range(params.long_range_passes):
+        level.evaluate(current, params, cost, ncc, textured)
+        poor = valid & textured & (cost > 1.0 - params.poor_ncc)
+        if not poor.any():
+            break
+        # a hypothesis must undercut both the current cost less the gain and the best so far
+        best_cost = np.where(poor, cost - np.float32(params.long_range_gain), -np.inf).astype(np.float32)
+        best_depth = current.copy()
+        for k in params.long_range_shifts:
+            for dy, dx in _DIRECTIONS[:4]:
+                hyp = np.where(valid, _shifted(current, dy * k, dx * k), np.float32(0))
+                level.evaluate(hyp, params, shifted_cost, ncc, textured)
+                take = (hyp > 0) & (shifted_cost < best_cost) & (shifted_cost <= max_cost)
+                best_cost[take] = shifted_cost[take]
+                best_depth[take] = hyp[take]
+        current = best_depth
+    return current
 
 
 def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: list[SourceView], rel: list,

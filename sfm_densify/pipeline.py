@@ -814,7 +814,9 @@ class _SourceImages:
                            MultiViewParams(window=d.mv_window + 2,
                                            round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
                                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
-                                           sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes),
+                                           sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes,
+                                           long_range_passes=d.mv_long_range_passes,
+                                           long_range_window=d.mv_window),
                            sparse_depth=sparse_depth, planes=planes)
         info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0),
                 "view_planes": res.info.get("view_planes", 0)}

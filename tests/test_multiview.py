@@ -107,6 +107,63 @@ def test_a_wall_that_interpolation_pulled_forward_by_30_percent_is_found_by_the_
     assert np.median(np.abs(_inner(off.depth) / _inner(ref.depth) - 1)) > 0.25
 
 
+def test_long_range_propagation_carries_a_depth_across_a_band_the_short_shifts_cannot_cross():
+    """A band 100 px wide whose prior is 1.5x too far (a surface that interpolation gave
+    another surface's depth), beyond the search's scales, with the sweep off: the short
+    shifts (at most 8 + 3 px at half resolution) repair its edges only; the long-range
+    passes bring the true depth from beside it. Pixels well away from the band, whose
+    depth matched already, are bit-identical with the propagation off."""
+    from dataclasses import replace
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    ref = views[1]
+    H, W = ref.depth.shape
+    a, b = W // 2 - 50, W // 2 + 50
+    prior = ref.depth.copy()
+    prior[:, a:b] *= np.float32(1.5)
+    rows = slice(32, H - 32)
+    on = replace(MultiViewParams(), sweep_planes=0)
+    off = replace(on, long_range_passes=0)
+    res_on = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), on)
+    res_off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), off)
+    err_on = np.abs(res_on.depth[rows, a:b] / ref.depth[rows, a:b] - 1)
+    assert np.median(err_on) < 0.005 and np.mean(err_on < 0.02) > 0.95
+    centre = slice(W // 2 - 20, W // 2 + 20)  # more than 11 half-resolution px from either edge
+    assert np.median(np.abs(res_off.depth[rows, centre] / ref.depth[rows, centre] - 1)) > 0.4
+    # left of the band by more than the widest window and shift reach at full resolution
+    np.testing.assert_array_equal(res_on.depth[:, : a - 40], res_off.depth[:, : a - 40])
+
+
+def test_long_range_propagation_changes_only_pixels_the_images_refute():
+    """At the working resolution: every pixel the pass changes had an NCC under
+    ``poor_ncc`` under its old depth, and gets the true depth."""
+    from sfm_densify.multiview import _Level, propagate_to_poor_matches
+
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    ref = views[1]
+    srcs = _sources(views, 1)
+    T = ref.cam_from_world
+    rel = []
+    for sv in srcs:
+        R = sv.cam_from_world[:, :3] @ T[:, :3].T
+        rel.append((R, sv.cam_from_world[:, 3] - R @ T[:, 3]))
+    params = MultiViewParams()
+    level = _Level(to_grey(ref.rgb), ref.K, srcs, rel, 0.5, params.long_range_window)
+    truth = np.full((level.h, level.w), 5.0, np.float32)
+    current = truth.copy()
+    current[:, level.w // 2 - 25: level.w // 2 + 25] *= np.float32(1.5)
+    cost = np.empty_like(current)
+    ncc = np.empty_like(current)
+    textured = np.empty(current.shape, np.bool_)
+    level.evaluate(current, params, cost, ncc, textured)
+    poor = textured & (cost > 1.0 - params.poor_ncc)
+    out = propagate_to_poor_matches(level, current, params)
+    changed = out != current
+    assert changed.sum() > 0.8 * (current != truth).sum()
+    assert not np.any(changed & ~poor)
+    np.testing.assert_allclose(out[changed], 5.0, rtol=1e-6)
+
+
 def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane():
     """The same wall with the sweep off: the plane fitted to its SfM points (given in the
     world frame) is tested as a hypothesis and wins; without it the prior stays."""
