@@ -174,7 +174,7 @@ class MultiViewParams:
     few_sources_penalty: float = 0.2
     view_planes: int = 5
     view_plane_share: float = 0.05
-    long_range_passes: int = 2
+    long_range_passes: int = 1
     long_range_shifts: tuple = (4, 12, 32)
     long_range_window: int = 5
     poor_ncc: float = 0.5
