@@ -250,7 +250,7 @@ class DepthConfig(_Section):
            "--mv-scene-planes 0 they stay); needs the sweep (--mv-sweep-planes). 0: off.", unit="planes",
         minimum=0, maximum=16)
     mv_long_range_passes: int = option(
-        1, "Passes of the multi-view stage's long-range propagation: a pixel whose depth the photos refute "
+        2, "Passes of the multi-view stage's long-range propagation: a pixel whose depth the photos refute "
            "(NCC under 0.5 in a textured window) takes the depth of the pixel 4, 12 or 32 pixels away (at the "
            "stage's half resolution; up, down, left, right) whose depth matches it clearly better (NCC of "
            "0.7 or more, cost lower by 0.2): a box without SfM points of its own that interpolation gave "

@@ -130,10 +130,6 @@ class MultiViewParams:
         depth of the pixel ``long_range_shifts`` pixels away (working resolution; up,
         down, left, right) whose depth matches it with an NCC of at least
         ``long_range_min_ncc`` and a cost lower by ``long_range_gain`` (0 passes: off).
-    long_range_sweep_scales : the plane sweep's own pick at each pixel (its best plane,
-        before the sweep's acceptance tests), times each of these factors, is a hypothesis
-        of those passes too where it is nearer than the current depth by more than
-        ``sweep_min_change`` (empty: not offered).
     view_planes, view_plane_share : at most ``view_planes`` planes fitted to the plane
         sweep's accepted depths of the view (:func:`view_planes`), each with at least
         ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
@@ -174,13 +170,12 @@ class MultiViewParams:
     few_sources_penalty: float = 0.2
     view_planes: int = 5
     view_plane_share: float = 0.05
-    long_range_passes: int = 1
+    long_range_passes: int = 2
     long_range_shifts: tuple = (4, 12, 32)
     long_range_window: int = 5
     poor_ncc: float = 0.5
     long_range_min_ncc: float = 0.7
     long_range_gain: float = 0.2
-    long_range_sweep_scales: tuple = (0.97, 1.0, 1.03)
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
@@ -764,12 +759,12 @@ def _median_ratio(ratio: np.ndarray, ksize: int) -> np.ndarray:
 
 
 def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiViewParams,
-            extra: tuple = (), sweep_pick: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            extra: tuple = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Winner-take-all over hypothesis maps built from the current estimate, one round per
     entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
     first round too, each to beat the kept hypothesis by its own margin. The long-range
-    propagation (:func:`propagate_to_poor_matches`, offered ``sweep_pick`` too) runs
-    after the first round, so that the later rounds refine what it brings."""
+    propagation (:func:`propagate_to_poor_matches`) runs after the first round, so that
+    the later rounds refine what it brings."""
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
@@ -794,15 +789,14 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
                     best_depth, best_ncc)
         current = best_depth
         if r == 0 and params.long_range_passes:
-            current = propagate_to_poor_matches(level, current, params, sweep_pick)
+            current = propagate_to_poor_matches(level, current, params)
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
 
 
-def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams,
-                              sweep_pick: Optional[np.ndarray] = None) -> np.ndarray:
+def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
     """Long-range propagation, only into pixels whose depth the images refute.
 
     A pixel is poorly matched where its window (``params.long_range_window``) is textured
@@ -817,18 +811,10 @@ def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiV
     shifts open to every pixel matched the repeated bricks of the lund facades 30-60 px
     away (see the README).
 
-    A surface with no right depth anywhere near (a box without SfM points, a thin pole)
-    gets one from ``sweep_pick``, the plane sweep's best plane per pixel, scaled by each
-    of ``params.long_range_sweep_scales``, only where it is nearer than the current
-    depth by more than ``params.sweep_min_change``: a foreground surface given the
-    background's depth needs a nearer one, and farther picks drew blobs of far depth on
-    the lund cobbles.
-
     Parameters
     ----------
     level : the working resolution's :class:`_Level`.
     current : (h, w) float32 depth at that resolution, 0 = none.
-    sweep_pick : (h, w) float32 at that resolution, 0 = none; or None.
 
     Returns
     -------
@@ -850,24 +836,19 @@ def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiV
         # a hypothesis must undercut both the current cost less the gain and the best so far
         best_cost = np.where(poor, cost - np.float32(params.long_range_gain), -np.inf).astype(np.float32)
         best_depth = current.copy()
-        hyps = [_shifted(current, dy * k, dx * k) for k in params.long_range_shifts for dy, dx in _DIRECTIONS[:4]]
-        if sweep_pick is not None:
-            nearer = np.float32(math.exp(-params.sweep_min_change)) * current
-            for f in params.long_range_sweep_scales:
-                z = sweep_pick * np.float32(f)
-                hyps.append(np.where(z < nearer, z, np.float32(0)))
-        for hyp in hyps:
-            hyp = np.where(valid, hyp, np.float32(0))
-            level.evaluate(hyp, params, shifted_cost, ncc, textured)
-            take = (hyp > 0) & (shifted_cost < best_cost) & (shifted_cost <= max_cost)
-            best_cost[take] = shifted_cost[take]
-            best_depth[take] = hyp[take]
+        for k in params.long_range_shifts:
+            for dy, dx in _DIRECTIONS[:4]:
+                hyp = np.where(valid, _shifted(current, dy * k, dx * k), np.float32(0))
+                level.evaluate(hyp, params, shifted_cost, ncc, textured)
+                take = (hyp > 0) & (shifted_cost < best_cost) & (shifted_cost <= max_cost)
+                best_cost[take] = shifted_cost[take]
+                best_depth[take] = hyp[take]
         current = best_depth
     return current
 
 
 def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: list[SourceView], rel: list,
-                params: MultiViewParams) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
+                params: MultiViewParams) -> Optional[np.ndarray]:
     """Depths far from the current estimate that the images prefer, from a coarse
     fronto-parallel plane sweep, as a hypothesis map for the search (0 = none).
 
@@ -885,16 +866,13 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
 
     Returns
     -------
-    accepted : (h, w) float32 depth at the sweep's resolution (0 = none), or None where no
-        pixel qualifies.
-    pick : (h, w) float32, the best plane's refined depth at every pixel where it is not
-        the first or the last plane (0 elsewhere), before those tests; None without depth.
+    (h, w) float32 depth at the sweep's resolution, or None where no pixel qualifies.
     """
     level = _Level(grey, K, sources, rel, params.sweep_scale, params.sweep_window)
     current = _resize_depth(depth, (level.h, level.w))
     valid = current > 0
     if not valid.any():
-        return None, None
+        return None
     lo, hi = np.percentile(current[valid], [1, 99])
     lo, hi = lo * params.sweep_range[0], hi * params.sweep_range[1]
     n = params.sweep_planes
@@ -928,10 +906,9 @@ def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: lis
         far = (apart >= 2) & (apart * step >= np.log(1.2))
         second = np.where(far, costs, np.inf).min(axis=0)
         take &= second - c0 >= params.sweep_unique
-    pick = np.where(valid & inner, z, 0).astype(np.float32)
     if not take.any():
-        return None, pick
-    return np.where(take, z, 0).astype(np.float32), pick
+        return None
+    return np.where(take, z, 0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------- scene planes
@@ -1182,12 +1159,9 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         maps = [nearest] + [_shifted(nearest, dy * 3, dx * 3) for dy, dx in _DIRECTIONS[:params.sfm_directions]]
         extra = [(m, params.margin) for m in maps]
     n_view_planes = 0
-    sweep_pick = None
     if params.sweep_planes:
         t1 = time.perf_counter()
-        swept, pick = plane_sweep(grey, depth, K, sources, rel, params)
-        if pick is not None and params.long_range_passes and params.long_range_sweep_scales:
-            sweep_pick = _resize_depth(pick, (half.h, half.w))
+        swept = plane_sweep(grey, depth, K, sources, rel, params)
         if swept is not None:
             swept_h = _resize_depth(swept, (half.h, half.w))
             extra.append((swept_h, params.sweep_margin))
@@ -1204,7 +1178,7 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
                                  support=lambda z: plane_support(planes, z, T, half.xv, half.yv))
         extra += hyps
         n_planes = len(hyps)
-    d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra, sweep_pick=sweep_pick)
+    d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
     timings["search"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     with np.errstate(divide="ignore", invalid="ignore"):

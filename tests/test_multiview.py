@@ -164,34 +164,6 @@ def test_long_range_propagation_changes_only_pixels_the_images_refute():
     np.testing.assert_allclose(out[changed], 5.0, rtol=1e-6)
 
 
-def test_long_range_propagation_takes_the_sweeps_pick_only_where_it_is_nearer():
-    """No right depth anywhere near (the whole view 1.4x too far): the shifts cannot help,
-    the plane sweep's pick (the truth, 1% off) can, scaled by 0.97, 1 or 1.03; a pick
-    farther than the current depth (the view 1.4x too near) is never offered."""
-    from sfm_densify.multiview import _Level, propagate_to_poor_matches
-
-    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
-    ref = views[1]
-    srcs = _sources(views, 1)
-    T = ref.cam_from_world
-    rel = []
-    for sv in srcs:
-        R = sv.cam_from_world[:, :3] @ T[:, :3].T
-        rel.append((R, sv.cam_from_world[:, 3] - R @ T[:, 3]))
-    params = MultiViewParams()
-    level = _Level(to_grey(ref.rgb), ref.K, srcs, rel, 0.5, params.long_range_window)
-    truth = np.full((level.h, level.w), 5.0, np.float32)
-    pick = truth * np.float32(1.01)
-    inner = (slice(16, -16), slice(16, -16))
-    too_far = truth * np.float32(1.4)
-    out = propagate_to_poor_matches(level, too_far, params, pick)
-    np.testing.assert_array_equal(propagate_to_poor_matches(level, too_far, params), too_far)
-    err = np.abs(out[inner] / truth[inner] - 1)
-    assert np.mean(err < 0.03) > 0.95 and np.median(err) < 0.02
-    too_near = truth / np.float32(1.4)
-    np.testing.assert_array_equal(propagate_to_poor_matches(level, too_near, params, pick), too_near)
-
-
 def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane():
     """The same wall with the sweep off: the plane fitted to its SfM points (given in the
     world frame) is tested as a hypothesis and wins; without it the prior stays."""
