@@ -231,8 +231,9 @@ class DepthConfig(_Section):
         4, "Neighbouring views each view's depth is checked against photometrically (multi-view stage).",
         unit="views", minimum=1, maximum=16)
     mv_window: int = option(
-        5, "Side of the NCC window of the multi-view stage's last search round, at its working "
-           "resolution (half the view's); the first round and the refinement use 2 more.", unit="pixels",
+        5, "Side of the NCC window of the multi-view stage's last search round and of its long-range "
+           "propagation, at its working resolution (half the view's); the first round and the refinement "
+           "use 2 more.", unit="pixels",
         minimum=3, maximum=15)
     mv_prior_weight: float = option(
         0.05, "Pull of the multi-view stage towards the input depth, in cost units (1 - NCC); reached "
@@ -250,11 +251,13 @@ class DepthConfig(_Section):
            "--mv-scene-planes 0 they stay); needs the sweep (--mv-sweep-planes). 0: off.", unit="planes",
         minimum=0, maximum=16)
     mv_long_range_passes: int = option(
-        2, "Passes of the multi-view stage's long-range propagation: a pixel whose depth the photos refute "
-           "(NCC under 0.5 in a textured window) takes the depth of the pixel 4, 12 or 32 pixels away (at the "
-           "stage's half resolution; up, down, left, right) whose depth matches it clearly better (NCC of "
-           "0.7 or more, cost lower by 0.2): a box without SfM points of its own that interpolation gave "
-           "the wall's depth. Well-matched pixels keep their depth. 0: off.", unit="passes",
+        2, "Passes of the multi-view stage's long-range propagation, after its first search round: a "
+           "pixel whose depth the photos refute (NCC under 0.5 in a textured --mv-window window; where only "
+           "one source sees it, under 0.7; or no source sees it at that depth) takes the depth of the pixel 4, 12 or 32 "
+           "pixels away (at the stage's half resolution; up, down, left, right) that matches it best, if "
+           "with an NCC of 0.7 or more (0.9 with one source): a box without SfM points of its own that "
+           "interpolation gave the wall's depth. Well-matched pixels keep their depth. 0: off.",
+        unit="passes",
         minimum=0, maximum=8)
     mv_scene_planes: int = option(
         8, "Dominant planes fitted to the SfM points (floors, walls, facades; sequential RANSAC, inliers "

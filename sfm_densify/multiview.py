@@ -123,13 +123,15 @@ class MultiViewParams:
         from the current depth by more than ``plane_min_change`` and at most
         ``plane_max_change`` (both in log depth; 0.75 is a factor 2.1); each must beat the
         kept hypothesis by ``plane_margin``. The view planes likewise.
-    long_range_passes, long_range_shifts, long_range_window, poor_ncc, long_range_min_ncc, long_range_gain :
-        after the first round, ``long_range_passes`` passes of long-range propagation
-        (:func:`propagate_to_poor_matches`): a pixel whose current depth matches poorly
-        (NCC under ``poor_ncc`` in a textured ``long_range_window`` window) takes the
-        depth of the pixel ``long_range_shifts`` pixels away (working resolution; up,
-        down, left, right) whose depth matches it with an NCC of at least
-        ``long_range_min_ncc`` and a cost lower by ``long_range_gain`` (0 passes: off).
+    long_range_passes, long_range_shifts, long_range_window, poor_ncc, long_range_min_ncc :
+        after the first round (with more than one round), ``long_range_passes`` passes of
+        long-range propagation (:func:`_propagate_to_poor_matches`): a pixel whose current
+        depth matches poorly (a cost above 1 - ``poor_ncc`` in a textured
+        ``long_range_window`` window, also where no source sees it) takes the depth of the pixel
+        ``long_range_shifts`` pixels away (working resolution; up, down, left, right)
+        with the lowest cost, where that is at most 1 - ``long_range_min_ncc`` (0 passes:
+        off). Costs are 1 - NCC plus ``few_sources_penalty`` where one source sees the
+        window.
     view_planes, view_plane_share : at most ``view_planes`` planes fitted to the plane
         sweep's accepted depths of the view (:func:`view_planes`), each with at least
         ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
@@ -175,7 +177,6 @@ class MultiViewParams:
     long_range_window: int = 5
     poor_ncc: float = 0.5
     long_range_min_ncc: float = 0.7
-    long_range_gain: float = 0.2
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
@@ -184,6 +185,14 @@ class MultiViewParams:
                              f"per search round, got {[len(t) for t in per_round]} entries")
         if self.long_range_window < 3 or self.long_range_window % 2 == 0:
             raise ValueError(f"long_range_window must be odd and at least 3, got {self.long_range_window}")
+        if self.long_range_passes < 0:
+            raise ValueError(f"long_range_passes must be 0 (off) or more, got {self.long_range_passes}")
+        if self.long_range_passes and not (self.long_range_shifts and all(
+                isinstance(k, (int, np.integer)) and k > 0 for k in self.long_range_shifts)):
+            raise ValueError(f"long_range_shifts must be positive whole pixels, got {self.long_range_shifts}")
+        if not 0.0 <= self.poor_ncc <= self.long_range_min_ncc <= 1.0:
+            raise ValueError(f"need 0 <= poor_ncc <= long_range_min_ncc <= 1, got {self.poor_ncc} and "
+                             f"{self.long_range_min_ncc}")
         for n in tuple(self.round_directions) + (self.sfm_directions,):
             if n not in (4, 8):
                 raise ValueError(f"shift directions must be 4 or 8, got {n}")
@@ -763,8 +772,8 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
     """Winner-take-all over hypothesis maps built from the current estimate, one round per
     entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
     first round too, each to beat the kept hypothesis by its own margin. The long-range
-    propagation (:func:`propagate_to_poor_matches`) runs after the first round, so that
-    the later rounds refine what it brings."""
+    propagation (:func:`_propagate_to_poor_matches`) runs after the first round when
+    there is a later one, which refines what it brings (and gives the score)."""
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
@@ -788,38 +797,43 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
             _select(cost, ncc, hyp, prior, params.prior_weight, 1.0 - params.min_ncc, margin, best_cost,
                     best_depth, best_ncc)
         current = best_depth
-        if r == 0 and params.long_range_passes:
-            current = propagate_to_poor_matches(level, current, params)
+        if r == 0 and params.long_range_passes and len(params.round_scales) > 1:
+            # before a later round, which refines what it brings and scores it
+            current = _propagate_to_poor_matches(level, current, params)
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
 
 
-def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
+def _propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
     """Long-range propagation, only into pixels whose depth the images refute.
 
-    A pixel is poorly matched where its window (``params.long_range_window``) is textured
-    and its NCC under the current depth is below ``params.poor_ncc``: a surface that
-    interpolation gave another surface's depth (a box without SfM points of its own
-    behind the points of the wall), which the search's short shifts and small scales
-    cannot leave. Such a pixel takes the depth of the pixel 4, 12 or 32 px away (the
-    ``params.long_range_shifts``, up, down, left and right) whose depth gives it an NCC
-    of at least ``params.long_range_min_ncc`` and a cost lower by
-    ``params.long_range_gain``, the lowest of those; ``params.long_range_passes`` passes
-    carry a depth across a surface. Well-matched pixels keep their depth: long-range
-    shifts open to every pixel matched the repeated bricks of the lund facades 30-60 px
-    away (see the README).
+    A pixel is poorly matched where its window (``params.long_range_window``) is
+    textured and its cost under the current depth is above 1 - ``params.poor_ncc``
+    (cost: 1 - NCC over the best sources, plus the one-source penalty; 1.5 where no
+    source sees the window at that depth, which a wrong depth can cause; leaving those
+    out lowered within-2% on 3 weak_room views from 0.7187 to 0.7165): a surface that interpolation gave another surface's depth (a box without
+    SfM points of its own, given the depth of the wall behind it), which the search's
+    short shifts and small scales cannot leave. Such a pixel takes the depth of the
+    pixel ``params.long_range_shifts`` away (4, 12 and 32 px, up, down, left and right)
+    with the lowest cost, where that cost is at most 1 - ``params.long_range_min_ncc``
+    (so lower than its own); ``params.long_range_passes`` passes carry a depth across a
+    surface, and a pass that takes nothing ends them. Well-matched pixels keep their
+    depth: long-range shifts open to every pixel matched the repeated bricks of the lund
+    facades 30-60 px away (see the README).
 
     Parameters
     ----------
     level : the working resolution's :class:`_Level`.
-    current : (h, w) float32 depth at that resolution, 0 = none.
+    current : (h, w) depth at that resolution (camera z), 0 = none.
+    params : :class:`MultiViewParams` (the ``long_range_*`` and ``poor_ncc`` fields).
 
     Returns
     -------
     (h, w) float32 depth.
     """
+    current = np.ascontiguousarray(current, dtype=np.float32)
     level.set_window(params.long_range_window)
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
@@ -833,17 +847,23 @@ def propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiV
         poor = valid & textured & (cost > 1.0 - params.poor_ncc)
         if not poor.any():
             break
-        # a hypothesis must undercut both the current cost less the gain and the best so far
-        best_cost = np.where(poor, cost - np.float32(params.long_range_gain), -np.inf).astype(np.float32)
+        # a hypothesis must reach max_cost (below a poor pixel's own cost) and undercut the
+        # best so far (ties keep the first)
+        best_cost = np.where(poor, np.inf, -np.inf).astype(np.float32)
         best_depth = current.copy()
+        taken = False
         for k in params.long_range_shifts:
             for dy, dx in _DIRECTIONS[:4]:
                 hyp = np.where(valid, _shifted(current, dy * k, dx * k), np.float32(0))
                 level.evaluate(hyp, params, shifted_cost, ncc, textured)
-                take = (hyp > 0) & (shifted_cost < best_cost) & (shifted_cost <= max_cost)
-                best_cost[take] = shifted_cost[take]
-                best_depth[take] = hyp[take]
+                take = (hyp > 0) & (shifted_cost <= max_cost) & (shifted_cost < best_cost)
+                if take.any():
+                    taken = True
+                    best_cost[take] = shifted_cost[take]
+                    best_depth[take] = hyp[take]
         current = best_depth
+        if not taken:
+            break
     return current
 
 

@@ -33,7 +33,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Optional, Union
+from typing import TYPE_CHECKING, Iterable, Optional, Union
 
 import numpy as np
 import pycolmap
@@ -41,7 +41,7 @@ import pycolmap
 from . import export
 from .export import PlyStreamWriter
 from .align import global_align, lwlr_align, poisson_align
-from .config import DensifyConfig
+from .config import DensifyConfig, DepthConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, SfmDensifyError, StageOutputError
 from .fusion import (FilterRule, FusionView, TileAssembler, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
@@ -59,6 +59,9 @@ from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_f
 from .sky import SkyParams, sky_mask, world_up
 from .workspace import (CAMERAS_FILE, REPORT_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace,
                         check_image_names)
+
+if TYPE_CHECKING:  # multiview imports numba; the stage imports it when it runs
+    from .multiview import MultiViewParams
 
 logger = logging.getLogger(__name__)
 
@@ -745,6 +748,20 @@ def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes
     return planes
 
 
+def multiview_params(d: DepthConfig) -> MultiViewParams:
+    """The multi-view stage's :class:`~sfm_densify.multiview.MultiViewParams` from the
+    depth options: ``--mv-window`` is the last round's and the long-range propagation's
+    window, the first round and the refinement use 2 more."""
+    from .multiview import MultiViewParams
+
+    rounds = len(MultiViewParams.round_scales)
+    return MultiViewParams(window=d.mv_window + 2,
+                           round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
+                           full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
+                           sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes,
+                           long_range_passes=d.mv_long_range_passes, long_range_window=d.mv_window)
+
+
 class _MultiViewSources:
     """Source selection of the multi-view stage (in the coordinating process)."""
 
@@ -793,7 +810,7 @@ class _SourceImages:
     def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
                cfg: DensifyConfig, source_ids: list, planes=None):
         """(refined depth (SfM units), photometric score, report entry)."""
-        from .multiview import MultiViewParams, refine_depth
+        from .multiview import refine_depth
 
         sources, names, problems = [], [], []
         for i in source_ids:
@@ -808,15 +825,7 @@ class _SourceImages:
                 note = "no neighbouring image could be read: " + "; ".join(problems)
             logger.warning("multi-view stage: %s keeps its input depth: %s", view.name, note)
             return depth, np.zeros(depth.shape, np.float32), {"sources": [], "note": note}
-        d = cfg.depth
-        rounds = len(MultiViewParams.round_scales)  # the first round at the wider window
-        res = refine_depth(image, depth, view.K, view.cam_from_world, sources,
-                           MultiViewParams(window=d.mv_window + 2,
-                                           round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
-                                           full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
-                                           sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes,
-                                           long_range_passes=d.mv_long_range_passes,
-                                           long_range_window=d.mv_window),
+        res = refine_depth(image, depth, view.K, view.cam_from_world, sources, multiview_params(cfg.depth),
                            sparse_depth=sparse_depth, planes=planes)
         info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0),
                 "view_planes": res.info.get("view_planes", 0)}

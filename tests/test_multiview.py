@@ -108,36 +108,38 @@ def test_a_wall_that_interpolation_pulled_forward_by_30_percent_is_found_by_the_
 
 
 def test_long_range_propagation_carries_a_depth_across_a_band_the_short_shifts_cannot_cross():
-    """A band 100 px wide whose prior is 1.5x too far (a surface that interpolation gave
+    """A band 200 px wide whose prior is 1.5x too far (a surface that interpolation gave
     another surface's depth), beyond the search's scales, with the sweep off: the short
-    shifts (at most 8 + 3 px at half resolution) repair its edges only; the long-range
-    passes bring the true depth from beside it. Pixels well away from the band, whose
-    depth matched already, are bit-identical with the propagation off."""
+    shifts (at most 8 + 3 px at half resolution) repair its edges only; one long-range
+    pass reaches 32 half-resolution px in from either side, the second the rest. Pixels
+    well away from the band, whose depth matched already, are bit-identical with the
+    propagation off."""
     from dataclasses import replace
 
-    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS, width=400)
     ref = views[1]
     H, W = ref.depth.shape
-    a, b = W // 2 - 50, W // 2 + 50
+    a, b = W // 2 - 100, W // 2 + 100
     prior = ref.depth.copy()
     prior[:, a:b] *= np.float32(1.5)
     rows = slice(32, H - 32)
-    on = replace(MultiViewParams(), sweep_planes=0)
-    off = replace(on, long_range_passes=0)
-    res_on = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), on)
-    res_off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1), off)
-    err_on = np.abs(res_on.depth[rows, a:b] / ref.depth[rows, a:b] - 1)
-    assert np.median(err_on) < 0.005 and np.mean(err_on < 0.02) > 0.95
-    centre = slice(W // 2 - 20, W // 2 + 20)  # more than 11 half-resolution px from either edge
-    assert np.median(np.abs(res_off.depth[rows, centre] / ref.depth[rows, centre] - 1)) > 0.4
+    two = replace(MultiViewParams(), sweep_planes=0)
+    assert two.long_range_passes == 2
+    runs = {n: refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1),
+                            replace(two, long_range_passes=n)).depth for n in (0, 1, 2)}
+    err = {n: np.abs(d[rows, a:b] / ref.depth[rows, a:b] - 1) for n, d in runs.items()}
+    assert np.median(err[2]) < 0.005 and np.mean(err[2] < 0.02) > 0.95
+    centre = slice(W // 2 - 20, W // 2 + 20)  # more than 32 + 11 half-resolution px from either edge
+    for n in (0, 1):
+        assert np.median(np.abs(runs[n][rows, centre] / ref.depth[rows, centre] - 1)) > 0.4
     # left of the band by more than the widest window and shift reach at full resolution
-    np.testing.assert_array_equal(res_on.depth[:, : a - 40], res_off.depth[:, : a - 40])
+    np.testing.assert_array_equal(runs[2][:, : a - 40], runs[0][:, : a - 40])
 
 
 def test_long_range_propagation_changes_only_pixels_the_images_refute():
     """At the working resolution: every pixel the pass changes had an NCC under
     ``poor_ncc`` under its old depth, and gets the true depth."""
-    from sfm_densify.multiview import _Level, propagate_to_poor_matches
+    from sfm_densify.multiview import _Level, _propagate_to_poor_matches
 
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
     ref = views[1]
@@ -157,7 +159,7 @@ def test_long_range_propagation_changes_only_pixels_the_images_refute():
     textured = np.empty(current.shape, np.bool_)
     level.evaluate(current, params, cost, ncc, textured)
     poor = textured & (cost > 1.0 - params.poor_ncc)
-    out = propagate_to_poor_matches(level, current, params)
+    out = _propagate_to_poor_matches(level, current, params)
     changed = out != current
     assert changed.sum() > 0.8 * (current != truth).sum()
     assert not np.any(changed & ~poor)
@@ -389,6 +391,22 @@ def test_shift_directions_other_than_4_or_8_are_refused():
         MultiViewParams(round_directions=(4, 6))
     with pytest.raises(ValueError, match="4 or 8"):
         MultiViewParams(sfm_directions=2)
+
+
+def test_long_range_settings_are_checked_and_reach_the_stage_from_the_options():
+    from sfm_densify.config import DepthConfig
+    from sfm_densify.pipeline import multiview_params
+
+    for bad, match in (({"long_range_window": 4}, "odd and at least 3"), ({"long_range_passes": -1}, "0 .off."),
+                       ({"long_range_shifts": (4, 0)}, "positive whole pixels"),
+                       ({"long_range_shifts": ()}, "positive whole pixels"),
+                       ({"poor_ncc": 0.8}, "poor_ncc <= long_range_min_ncc")):
+        with pytest.raises(ValueError, match=match):
+            MultiViewParams(**bad)
+    assert MultiViewParams(long_range_passes=0, long_range_shifts=()).long_range_passes == 0
+    p = multiview_params(DepthConfig(mv_long_range_passes=3, mv_window=7))
+    assert (p.long_range_passes, p.long_range_window, p.round_windows) == (3, 7, (9, 7))
+    assert multiview_params(DepthConfig()).long_range_passes == 2
 
 
 def test_round_settings_of_different_lengths_are_refused():
