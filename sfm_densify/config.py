@@ -253,12 +253,11 @@ class DepthConfig(_Section):
     mv_long_range_passes: int = option(
         2, "Passes of the multi-view stage's long-range propagation, after its first search round: a "
            "pixel whose depth the photos refute (NCC under 0.5 in a textured --mv-window window; where only "
-           "one source sees it, under 0.7; or no source sees it at that depth) takes the depth of the pixel 4, 12 or 32 "
-           "pixels away (at the stage's half resolution; up, down, left, right) that matches it best, if "
-           "with an NCC of 0.7 or more (0.9 with one source): a box without SfM points of its own that "
-           "interpolation gave the wall's depth. Well-matched pixels keep their depth. 0: off.",
-        unit="passes",
-        minimum=0, maximum=8)
+           "one source sees it, under 0.7; or no source sees it at that depth) takes the depth of the pixel "
+           "4, 12 or 32 pixels away (at the stage's half resolution; up, down, left, right) that matches it "
+           "best, if with an NCC of 0.7 or more (0.9 with one source): a box without SfM points of its own "
+           "that interpolation gave the wall's depth. Well-matched pixels keep their depth. 0: off.",
+        unit="passes", minimum=0, maximum=8)
     mv_scene_planes: int = option(
         8, "Dominant planes fitted to the SfM points (floors, walls, facades; sequential RANSAC, inliers "
            "within 1% of the median SfM depth) whose depth the multi-view stage tests as a hypothesis in "

@@ -127,8 +127,8 @@ class MultiViewParams:
         after the first round (with more than one round), ``long_range_passes`` passes of
         long-range propagation (:func:`_propagate_to_poor_matches`): a pixel whose current
         depth matches poorly (a cost above 1 - ``poor_ncc`` in a textured
-        ``long_range_window`` window, also where no source sees it) takes the depth of the pixel
-        ``long_range_shifts`` pixels away (working resolution; up, down, left, right)
+        ``long_range_window`` window, also where no source sees it) takes the depth of
+        the pixel ``long_range_shifts`` pixels away (working resolution; up, down, left, right)
         with the lowest cost, where that is at most 1 - ``long_range_min_ncc`` (0 passes:
         off). Costs are 1 - NCC plus ``few_sources_penalty`` where one source sees the
         window.
@@ -812,10 +812,11 @@ def _propagate_to_poor_matches(level: _Level, current: np.ndarray, params: Multi
     A pixel is poorly matched where its window (``params.long_range_window``) is
     textured and its cost under the current depth is above 1 - ``params.poor_ncc``
     (cost: 1 - NCC over the best sources, plus the one-source penalty; 1.5 where no
-    source sees the window at that depth, which a wrong depth can cause; leaving those
-    out lowered within-2% on 3 weak_room views from 0.7187 to 0.7165): a surface that interpolation gave another surface's depth (a box without
-    SfM points of its own, given the depth of the wall behind it), which the search's
-    short shifts and small scales cannot leave. Such a pixel takes the depth of the
+    source sees the window at that depth, which a wrong depth can cause: leaving those
+    out lowered the pixels within 2% on 3 weak_room views from 0.7187 to 0.7165). That
+    is a surface that interpolation gave another surface's depth (a box without SfM
+    points of its own, given the depth of the wall behind it), which the search's short
+    shifts and small scales cannot leave. Such a pixel takes the depth of the
     pixel ``params.long_range_shifts`` away (4, 12 and 32 px, up, down, left and right)
     with the lowest cost, where that cost is at most 1 - ``params.long_range_min_ncc``
     (so lower than its own); ``params.long_range_passes`` passes carry a depth across a
