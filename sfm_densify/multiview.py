@@ -1129,6 +1129,20 @@ def _plane_hypotheses(rows: np.ndarray, pose: np.ndarray, prior: np.ndarray, xv:
     return out
 
 
+def relative_poses(cam_from_world: np.ndarray, sources: list[SourceView]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each source's (R, t) from the view's camera frame: x_source = R x_view + t.
+
+    cam_from_world : (3, 4) the view's pose; the sources' poses in the same world frame.
+    """
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    rel = []
+    for s in sources:
+        Ts = np.asarray(s.cam_from_world, dtype=np.float64)
+        R = Ts[:, :3] @ T[:, :3].T
+        rel.append((R, Ts[:, 3] - R @ T[:, 3]))
+    return rel
+
+
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                  sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
                  sparse_depth: Optional[np.ndarray] = None, planes: Optional[ScenePlanes] = None) -> MultiViewResult:
@@ -1161,12 +1175,7 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
         return MultiViewResult(depth.copy(), np.zeros((H, W), np.float32), info={"sources": 0})
     grey = to_grey(ref_rgb)
     T = np.asarray(cam_from_world, dtype=np.float64)
-    rel = []
-    for s in sources:
-        Ts = np.asarray(s.cam_from_world, dtype=np.float64)
-        R = Ts[:, :3] @ T[:, :3].T  # source from view
-        t = Ts[:, 3] - R @ T[:, 3]
-        rel.append((R, t))
+    rel = relative_poses(T, sources)
     timings = {}
     half = _Level(grey, K, sources, rel, params.scale, params.window)
     prior_h = _resize_depth(depth, (half.h, half.w))

@@ -27,10 +27,16 @@ from typing import Literal, Protocol, runtime_checkable
 import numba as nb
 import numpy as np
 
+from .config import DepthConfig
+
 logger = logging.getLogger(__name__)
 
-#: Default image-edge softness of the planar prior (CIELAB units, 8-bit scale).
-EDGE_SOFTNESS = 5.0
+#: Default image-edge softness of the planar prior (CIELAB units, 8-bit scale): the
+#: ``planar_edge_softness`` option's.
+EDGE_SOFTNESS = DepthConfig.planar_edge_softness
+#: Default reach beyond the triangulation (fraction of the image diagonal): the
+#: ``planar_extrapolation`` option's.
+MAX_EXTRAPOLATION = DepthConfig.planar_extrapolation
 #: Side of the window (pixels at half resolution) of the planar prior's texture level.
 TEXTURE_WINDOW = 15
 
@@ -347,7 +353,7 @@ class PlanarPrior:
 
     name = "planar"
 
-    def __init__(self, max_extrapolation: float = 0.03, edge_softness: float = EDGE_SOFTNESS):
+    def __init__(self, max_extrapolation: float = MAX_EXTRAPOLATION, edge_softness: float = EDGE_SOFTNESS):
         if not max_extrapolation >= 0:
             raise ValueError(f"max_extrapolation must be >= 0, got {max_extrapolation}")
         if not edge_softness >= 0:

@@ -139,18 +139,14 @@ def test_long_range_propagation_carries_a_depth_across_a_band_the_short_shifts_c
 def test_long_range_propagation_changes_only_pixels_the_images_refute():
     """At the working resolution: every pixel the pass changes had an NCC under
     ``poor_ncc`` under its old depth, and gets the true depth."""
-    from sfm_densify.multiview import _Level, _propagate_to_poor_matches
+    from sfm_densify.multiview import _Level, _propagate_to_poor_matches, relative_poses
 
     views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
     ref = views[1]
     srcs = _sources(views, 1)
-    T = ref.cam_from_world
-    rel = []
-    for sv in srcs:
-        R = sv.cam_from_world[:, :3] @ T[:, :3].T
-        rel.append((R, sv.cam_from_world[:, 3] - R @ T[:, 3]))
     params = MultiViewParams()
-    level = _Level(to_grey(ref.rgb), ref.K, srcs, rel, 0.5, params.long_range_window)
+    level = _Level(to_grey(ref.rgb), ref.K, srcs, relative_poses(ref.cam_from_world, srcs), 0.5,
+                   params.long_range_window)
     truth = np.full((level.h, level.w), 5.0, np.float32)
     current = truth.copy()
     current[:, level.w // 2 - 25: level.w // 2 + 25] *= np.float32(1.5)
