@@ -157,7 +157,8 @@ class DepthConfig(_Section):
         None, "Expected sha256 of the prior model file, checked before it is opened.", metavar="HEX")
     planar_extrapolation: float = option(
         0.03, "Planar prior: how far beyond the triangulation of the view's SfM points the nearest "
-              "point's depth is carried; farther pixels get no depth.", unit="fraction of the image diagonal",
+              "point's depth is carried; farther pixels get no depth, unless the multi-view stage "
+              "confirms them (--mv-extrapolation).", unit="fraction of the image diagonal",
         minimum=0.0)
     planar_edge_softness: float = option(
         5.0, "Planar prior: edge-aware interpolation. Inside each triangle of SfM points, a point's "
@@ -265,6 +266,16 @@ class DepthConfig(_Section):
            "points' height range: a floor seen between objects, which interpolation bridges with the "
            "objects' depths, gets the floor's own depth where the images agree. 0: off.", unit="planes",
         minimum=0, maximum=32)
+    mv_extrapolation: float = option(
+        0.15, "Multi-view stage with the planar prior: the prior's depth is carried this far beyond the "
+              "triangulation of the view's SfM points (instead of --planar-extrapolation), and a pixel "
+              "beyond --planar-extrapolation keeps a depth only where the photometric search confirms it "
+              "(an NCC of at least --mv-extrapolation-ncc): walls above the objects and ground near the "
+              "camera that hold no SfM point. 0: off.", unit="fraction of the image diagonal", minimum=0.0)
+    mv_extrapolation_ncc: float = option(
+        0.7, "NCC (against the source views, in the view's best sources) that a pixel beyond "
+             "--planar-extrapolation needs to keep the depth --mv-extrapolation gave it.", unit="NCC",
+        minimum=0.0, maximum=1.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -84,11 +84,14 @@ class ViewDepth:
     depth : (H, W) float32 depth, the sparse depth's units, 0 = none.
     coarse : (H, W) float32 aligned depth before refinement.
     timings : seconds per step (prior, align, refine).
+    extrapolation : (H, W) float32 distance (pixels) beyond the region where the prior
+        interpolates, or None (:class:`~sfm_densify.priors.PriorOutput`).
     """
 
     depth: np.ndarray
     coarse: np.ndarray
     timings: dict
+    extrapolation: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -233,7 +236,7 @@ def densify_view(
     if bad:
         logger.warning("refiner %r returned NaN, inf or <= 0 depth at %.1f%% of the pixels; they get no depth",
                        refiner.name, 100.0 * bad / max(int(expected.sum()), 1))
-    return ViewDepth(depth=depth, coarse=coarse, timings=t)
+    return ViewDepth(depth=depth, coarse=coarse, timings=t, extrapolation=prior_out.extrapolation)
 
 
 # ---------------------------------------------------------------------------- stages setup
@@ -248,11 +251,44 @@ def _providers(device: str) -> Optional[list[str]]:
     return None
 
 
+def planar_reach(d: DepthConfig) -> float:
+    """How far beyond the triangulation of a view's SfM points the planar prior's depth
+    goes (fraction of the image diagonal): ``--mv-extrapolation`` with the multi-view
+    stage, which then keeps the pixels beyond ``--planar-extrapolation`` only where the
+    photos confirm them (:func:`drop_unconfirmed`)."""
+    return max(d.planar_extrapolation, d.mv_extrapolation) if d.multiview else d.planar_extrapolation
+
+
+def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray,
+                     d: DepthConfig) -> tuple[np.ndarray, int]:
+    """No depth beyond ``--planar-extrapolation`` from the triangulation of the view's SfM
+    points, except where the multi-view score is at least ``--mv-extrapolation-ncc``:
+    there only the photos support the planar prior's extended depth. Elsewhere the
+    depth is what ``--planar-extrapolation`` alone gives (the same pixels).
+
+    Parameters
+    ----------
+    depth : (H, W) float32 depth after the multi-view stage (any units), 0 = none.
+    score : (H, W) its photometric score (NCC, 0-1).
+    extrapolation : (H, W) each pixel's distance beyond the triangulation, pixels
+        (:attr:`~sfm_densify.priors.PriorOutput.extrapolation` of the planar prior).
+
+    Returns
+    -------
+    The (H, W) float32 depth, and how many pixels beyond the reach kept theirs.
+    """
+    h, w = depth.shape
+    # the planar prior's own test of its reach, with --planar-extrapolation
+    beyond = ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
+    out = np.where(beyond & (score < d.mv_extrapolation_ncc), np.float32(0), depth).astype(np.float32)
+    return out, int(np.count_nonzero(beyond & (out > 0)))
+
+
 def make_prior(config: DensifyConfig) -> Prior:
     """The prior stage of a :meth:`~sfm_densify.config.DensifyConfig.resolved` config."""
     spec = config.depth.prior
     if spec == "planar":
-        return PlanarPrior(max_extrapolation=config.depth.planar_extrapolation,
+        return PlanarPrior(max_extrapolation=planar_reach(config.depth),
                            edge_softness=config.depth.planar_edge_softness)
     if not isinstance(spec, (str, Path)):
         return spec  # a Prior object given through the API
@@ -717,6 +753,10 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
         t0 = time.perf_counter()
         depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources,
                                                        job.planes)
+        if dcfg.prior == "planar" and vd.extrapolation is not None and planar_reach(dcfg) > dcfg.planar_extrapolation:
+            depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg)
+            score = np.where(depth_sfm > 0, score, np.float32(0))
+            mv_info["beyond_reach"] = n_beyond / depth_sfm.size
         score_png = export.encode_png(np.round(score * 255).astype(np.uint8))
         timings["multiview"] = time.perf_counter() - t0
     if mask is not None:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Optional, Protocol, runtime_checkable
 
 import numba as nb
 import numpy as np
@@ -55,11 +55,17 @@ class PriorOutput:
         Space in which ``values`` is affine to the truth.
     valid : (H, W) bool
         Pixels where ``values`` can be used.
+    extrapolation : (H, W) float32 or None
+        How far each pixel lies beyond the region where the prior interpolates, in pixels
+        (0 inside it): the planar prior's distance from the triangulation of the SfM
+        points (0 everywhere where they make no triangle). None for a prior without
+        such a region (a network's).
     """
 
     values: np.ndarray
     kind: PriorKind
     valid: np.ndarray
+    extrapolation: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("depth", "disparity"):
@@ -70,6 +76,11 @@ class PriorOutput:
             raise ValueError(
                 f"prior values {self.values.shape} and valid {self.valid.shape} must be equal (H, W)"
             )
+        if self.extrapolation is not None:
+            self.extrapolation = np.asarray(self.extrapolation, dtype=np.float32)
+            if self.extrapolation.shape != self.values.shape:
+                raise ValueError(f"prior extrapolation {self.extrapolation.shape} and values "
+                                 f"{self.values.shape} must be equal (H, W)")
 
 
 @runtime_checkable
@@ -387,14 +398,18 @@ class PlanarPrior:
         dense = planar_interpolation(uv, values[rows, cols], H, W, image=image, edge_softness=self.edge_softness)
         miss = ~np.isfinite(dense)
         valid = np.ones((H, W), dtype=bool)
+        # pixels beyond the triangulation: their distance from it (points that make no
+        # triangle fill the whole view by the nearest value, all of it valid: 0 there)
+        dist = np.zeros((H, W), np.float32)
         if miss.any():
             dense[miss] = nearest_fill(values, known)[miss]
-            if np.isfinite(self.max_extrapolation) and (~miss).any():
+            if (~miss).any():
                 import cv2
 
                 dist = cv2.distanceTransform(miss.astype(np.uint8), cv2.DIST_L2, 5)
-                valid = dist <= self.max_extrapolation * np.hypot(H, W)
-        return PriorOutput(values=dense.astype(np.float32), kind="depth", valid=valid)
+                if np.isfinite(self.max_extrapolation):
+                    valid = dist <= self.max_extrapolation * np.hypot(H, W)
+        return PriorOutput(values=dense.astype(np.float32), kind="depth", valid=valid, extrapolation=dist)
 
 
 def default_prior() -> Prior:

@@ -273,3 +273,37 @@ def test_model_environment_variables(plane, tmp_path, monkeypatch):
     res = sfm_densify.densify(plane.sparse_dir, plane.image_dir, tmp_path / "b", progress=False,
                               prior="planar", mesh=False)
     assert res.report["depth"]["done"] == len(plane.names)
+
+
+def test_the_prior_reaches_past_the_sfm_points_only_where_the_photos_confirm_it(tmp_path):
+    """A textured plane whose SfM points cover only its centre: with the multi-view stage,
+    pixels farther than --planar-extrapolation from the points' triangulation get the
+    plane's depth where the source views confirm it, and the confirmed ones are right."""
+    p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4, width=240, height=180, n_points=800)
+    rec = pycolmap.Reconstruction(str(p.sparse_dir))
+    for pid in [i for i, pt in rec.points3D.items() if abs(pt.xyz[0]) > 0.8 or abs(pt.xyz[1]) > 0.6]:
+        rec.delete_point3D(pid)
+    rec.write_binary(str(p.sparse_dir))
+    runs = {x: sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / f"reach_{x}", progress=False, mesh=False,
+                                   mv_extrapolation=x) for x in (0.0, 0.15)}
+    from sfm_densify.priors import PlanarPrior
+    from sfm_densify.sparse import observations, sparse_depth_from_observations
+
+    rec = read_reconstruction(p.sparse_dir)
+    gained = beyond_px = 0
+    for name in p.names:
+        view, gt = _gt(p, name)
+        sparse = sparse_depth_from_observations(observations(rec, view), view.height, view.width)
+        dist = PlanarPrior().predict(None, sparse.depth).extrapolation
+        beyond = dist > 0.03 * np.hypot(view.height, view.width)
+        near, far = (np.load(runs[x].depth_path(name)) for x in (0.0, 0.15))
+        assert not np.any(near[beyond] > 0)  # without it, nothing there
+        np.testing.assert_array_equal(far[~beyond] > 0, near[~beyond] > 0)  # within reach, the same pixels
+        kept = beyond & (far > 0)
+        err = np.abs(far[kept] / gt[kept] - 1)
+        assert np.percentile(err, 95) < 0.02 and np.median(err) < 2e-3
+        assert not np.any(far[dist > 0.15 * np.hypot(view.height, view.width) + 1] > 0)
+        gained += int(kept.sum())
+        beyond_px += int((beyond & (dist <= 0.15 * np.hypot(view.height, view.width))).sum())
+    assert beyond_px > 0.2 * len(p.names) * 240 * 180  # the points leave much of each view bare
+    assert gained > 0.8 * beyond_px

@@ -104,13 +104,16 @@ def test_planar_extrapolation_option_sets_the_prior_band():
     image = np.zeros((H, W, 3), np.uint8)
     diag = np.hypot(H, W)
     for fraction in (0.0, 0.1):
-        prior = make_prior(DensifyConfig.from_preset("default", planar_extrapolation=fraction).resolved())
+        prior = make_prior(DensifyConfig.from_preset("fast", planar_extrapolation=fraction).resolved())
         out = prior.predict(image, sparse)
         # the hull spans rows 0-20 and columns 0-25; the band reaches fraction * diagonal beyond it
         assert out.valid[:21, :26].all()
         assert out.valid[20 + int(fraction * diag) - 1, 10]
         assert not out.valid[20 + int(np.ceil(fraction * diag)) + 2:, :].any()
         np.testing.assert_allclose(out.values[out.valid], 3.0)
+    # with the multi-view stage the prior reaches --mv-extrapolation, which confirms the rest
+    assert make_prior(DensifyConfig.from_preset("default").resolved()).max_extrapolation == 0.15
+    assert make_prior(DensifyConfig.from_preset("default", mv_extrapolation=0.0).resolved()).max_extrapolation == 0.03
     with pytest.raises(ConfigError, match="planar_extrapolation"):
         DensifyConfig.from_preset("default", planar_extrapolation=-0.5)
 
@@ -275,3 +278,44 @@ def test_triangles_within_two_percent_stay_linear():
     gated = planar_interpolation(uv, values, H, W, image=image, edge_softness=5.0)
     linear = planar_interpolation(uv, values, H, W)
     np.testing.assert_array_equal(gated, linear)
+
+
+def test_the_planar_prior_gives_each_pixel_s_distance_beyond_its_triangulation():
+    sparse = np.zeros((50, 100))
+    for (x, y) in ((20, 10), (60, 10), (60, 40), (20, 40), (40, 25)):
+        sparse[y, x] = 2.0
+    for reach in (0.03, 0.1):
+        out = PlanarPrior(max_extrapolation=reach).predict(None, sparse)
+        d = out.extrapolation
+        assert d.shape == (50, 100) and d.dtype == np.float32
+        assert np.all(d[10:41, 20:61] == 0)
+        assert abs(d[25, 80] - 20) < 1 and abs(d[25, 5] - 15) < 1 and abs(d[45, 40] - 5) < 1
+        np.testing.assert_array_equal(out.valid, d <= reach * np.hypot(50, 100))
+    collinear = np.zeros((20, 30))
+    collinear[5, 5] = collinear[5, 15] = collinear[5, 25] = 1.0  # no triangle: all filled, all valid
+    out = PlanarPrior().predict(None, collinear)
+    assert out.valid.all() and np.all(out.extrapolation == 0)
+
+
+def test_pixels_beyond_the_prior_s_reach_keep_a_depth_only_where_the_photos_confirm_it():
+    from sfm_densify.config import DepthConfig
+    from sfm_densify.pipeline import drop_unconfirmed, planar_reach
+
+    d = DepthConfig(multiview=True, planar_extrapolation=0.03, mv_extrapolation=0.15, mv_extrapolation_ncc=0.7)
+    assert planar_reach(d) == 0.15 and planar_reach(DepthConfig(planar_extrapolation=0.03)) == 0.03
+    assert planar_reach(DepthConfig(multiview=True, mv_extrapolation=0.0, planar_extrapolation=0.03)) == 0.03
+    H, W = 60, 80  # reach 0.03 x 100 = 3 px
+    sparse = np.zeros((H, W))
+    sparse[20, 20] = sparse[20, 40] = sparse[40, 40] = sparse[40, 20] = 2.0
+    prior = PlanarPrior(max_extrapolation=0.15).predict(None, sparse)
+    depth = np.where(prior.valid, prior.values, 0).astype(np.float32)
+    score = np.zeros((H, W), np.float32)
+    score[:, 50:] = 0.8  # confirmed on the right (the hull ends at x = 40, the wider reach at 55)
+    out, n_beyond = drop_unconfirmed(depth, score, prior.extrapolation, d)
+    # the pixels the prior reaches with --planar-extrapolation alone, exactly
+    np.testing.assert_array_equal(out[:, :50] > 0, PlanarPrior(max_extrapolation=0.03).predict(None, sparse).valid[:, :50])
+    assert np.all(out[20:41, 20:41] == 2.0) and out[30, 42] == 2.0  # inside, and 2 px beyond: kept
+    assert out[30, 10] == 0 and out[5, 30] == 0 and out[30, 47] == 0  # beyond, not confirmed
+    reached = prior.valid[:, 50:]  # beyond, confirmed: kept as far as the wider reach goes
+    assert reached.any() and np.all(out[:, 50:][reached] == 2.0) and not np.any(out[:, 50:][~reached])
+    assert n_beyond == int(reached.sum())
