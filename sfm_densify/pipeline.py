@@ -259,11 +259,18 @@ def planar_reach(d: DepthConfig) -> float:
     return max(d.planar_extrapolation, d.mv_extrapolation) if d.multiview else d.planar_extrapolation
 
 
+#: a connected patch of confirmed pixels beyond ``--planar-extrapolation`` smaller than this
+#: share of the view's pixels loses its depth (on lund a patch of a few hundred pixels at a
+#: dormer's edge against the sky took a facade's depth 4x too far)
+BEYOND_REACH_MIN_AREA = 0.0005
+
+
 def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray,
                      d: DepthConfig) -> tuple[np.ndarray, int]:
     """No depth beyond ``--planar-extrapolation`` from the triangulation of the view's SfM
-    points, except where the multi-view score is at least ``--mv-extrapolation-ncc``:
-    there only the photos support the planar prior's extended depth. Elsewhere the
+    points, except where the multi-view score is at least ``--mv-extrapolation-ncc``, in
+    connected patches (8-neighbours) of at least :data:`BEYOND_REACH_MIN_AREA` of the
+    view: there only the photos support the planar prior's extended depth. Elsewhere the
     depth is what ``--planar-extrapolation`` alone gives (the same pixels).
 
     Parameters
@@ -280,8 +287,14 @@ def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.nda
     h, w = depth.shape
     # the planar prior's own test of its reach, with --planar-extrapolation
     beyond = ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
-    out = np.where(beyond & (score < d.mv_extrapolation_ncc), np.float32(0), depth).astype(np.float32)
-    return out, int(np.count_nonzero(beyond & (out > 0)))
+    import cv2
+
+    kept = beyond & (score >= d.mv_extrapolation_ncc) & (depth > 0)
+    _, label, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
+    large = stats[:, cv2.CC_STAT_AREA] >= BEYOND_REACH_MIN_AREA * h * w
+    kept &= large[label]
+    out = np.where(beyond & ~kept, np.float32(0), depth).astype(np.float32)
+    return out, int(np.count_nonzero(kept))
 
 
 def make_prior(config: DensifyConfig) -> Prior:

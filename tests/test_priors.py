@@ -311,11 +311,13 @@ def test_pixels_beyond_the_prior_s_reach_keep_a_depth_only_where_the_photos_conf
     depth = np.where(prior.valid, prior.values, 0).astype(np.float32)
     score = np.zeros((H, W), np.float32)
     score[:, 50:] = 0.8  # confirmed on the right (the hull ends at x = 40, the wider reach at 55)
+    score[30, 8] = 0.9  # and one pixel on the left: a patch smaller than BEYOND_REACH_MIN_AREA
     out, n_beyond = drop_unconfirmed(depth, score, prior.extrapolation, d)
     # the pixels the prior reaches with --planar-extrapolation alone, exactly
     np.testing.assert_array_equal(out[:, :50] > 0, PlanarPrior(max_extrapolation=0.03).predict(None, sparse).valid[:, :50])
     assert np.all(out[20:41, 20:41] == 2.0) and out[30, 42] == 2.0  # inside, and 2 px beyond: kept
     assert out[30, 10] == 0 and out[5, 30] == 0 and out[30, 47] == 0  # beyond, not confirmed
+    assert prior.valid[30, 8] and out[30, 8] == 0  # confirmed, but alone
     reached = prior.valid[:, 50:]  # beyond, confirmed: kept as far as the wider reach goes
     assert reached.any() and np.all(out[:, 50:][reached] == 2.0) and not np.any(out[:, 50:][~reached])
     assert n_beyond == int(reached.sum())
