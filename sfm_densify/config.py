@@ -267,15 +267,17 @@ class DepthConfig(_Section):
            "objects' depths, gets the floor's own depth where the images agree. 0: off.", unit="planes",
         minimum=0, maximum=32)
     mv_extrapolation: float = option(
-        0.15, "Multi-view stage with the planar prior: the prior's depth is carried this far beyond the "
-              "triangulation of the view's SfM points (instead of --planar-extrapolation), and a pixel "
-              "beyond --planar-extrapolation keeps a depth only where the photometric search confirms it "
-              "(an NCC of at least --mv-extrapolation-ncc): walls above the objects and ground near the "
-              "camera that hold no SfM point. 0: off.", unit="fraction of the image diagonal", minimum=0.0)
+        0.15, "Multi-view stage with the built-in planar prior: the prior's depth is carried this far "
+              "beyond the triangulation of the view's SfM points (the wider of this and "
+              "--planar-extrapolation), and a pixel beyond --planar-extrapolation keeps a depth only where "
+              "the photometric search confirms it: a score of at least --mv-extrapolation-ncc, in a "
+              "connected patch of at least 0.05% of the view. For walls above the objects and ground near "
+              "the camera that hold no SfM point. 0 (or at most --planar-extrapolation): off.",
+        unit="fraction of the image diagonal", minimum=0.0)
     mv_extrapolation_ncc: float = option(
-        0.7, "NCC (against the source views, in the view's best sources) that a pixel beyond "
-             "--planar-extrapolation needs to keep the depth --mv-extrapolation gave it.", unit="NCC",
-        minimum=0.0, maximum=1.0)
+        0.7, "Photometric score (the multi-view stage's NCC against its best source views, as written "
+             "to OUT/photometric/) that a pixel beyond --planar-extrapolation needs to keep the depth "
+             "--mv-extrapolation gave it.", unit="NCC", minimum=0.0, maximum=1.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -264,32 +264,36 @@ def planar_reach(d: DepthConfig) -> float:
 #: dormer's edge against the sky took a facade's depth 4x too far)
 BEYOND_REACH_MIN_AREA = 0.0005
 
-
-def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray,
-                     d: DepthConfig) -> tuple[np.ndarray, int]:
+def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray, d: DepthConfig,
+                     keep: Optional[np.ndarray] = None) -> tuple[np.ndarray, int]:
     """No depth beyond ``--planar-extrapolation`` from the triangulation of the view's SfM
-    points, except where the multi-view score is at least ``--mv-extrapolation-ncc``, in
-    connected patches (8-neighbours) of at least :data:`BEYOND_REACH_MIN_AREA` of the
-    view: there only the photos support the planar prior's extended depth. Elsewhere the
-    depth is what ``--planar-extrapolation`` alone gives (the same pixels).
+    points, except where the photos confirm it: a multi-view score of at least
+    ``--mv-extrapolation-ncc``, in connected patches (8-neighbours) of at least
+    :data:`BEYOND_REACH_MIN_AREA` of the view. Pixels within ``--planar-extrapolation``
+    are left as they are.
 
     Parameters
     ----------
     depth : (H, W) float32 depth after the multi-view stage (any units), 0 = none.
-    score : (H, W) its photometric score (NCC, 0-1).
+    score : (H, W) its photometric score (the search's NCC at half resolution, brought to
+        full; 0-1, 0 where texture-less).
     extrapolation : (H, W) each pixel's distance beyond the triangulation, pixels
         (:attr:`~sfm_densify.priors.PriorOutput.extrapolation` of the planar prior).
+    keep : (H, W) bool, optional: the pixels that may have a depth at all (a user mask),
+        applied before the patches are measured.
 
     Returns
     -------
     The (H, W) float32 depth, and how many pixels beyond the reach kept theirs.
     """
+    import cv2
+
     h, w = depth.shape
     # the planar prior's own test of its reach, with --planar-extrapolation
     beyond = ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
-    import cv2
-
     kept = beyond & (score >= d.mv_extrapolation_ncc) & (depth > 0)
+    if keep is not None:
+        kept &= keep
     _, label, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
     large = stats[:, cv2.CC_STAT_AREA] >= BEYOND_REACH_MIN_AREA * h * w
     kept &= large[label]
@@ -767,7 +771,7 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
         depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources,
                                                        job.planes)
         if dcfg.prior == "planar" and vd.extrapolation is not None and planar_reach(dcfg) > dcfg.planar_extrapolation:
-            depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg)
+            depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg, keep=mask)
             score = np.where(depth_sfm > 0, score, np.float32(0))
             mv_info["beyond_reach"] = n_beyond / depth_sfm.size
         score_png = export.encode_png(np.round(score * 255).astype(np.uint8))

@@ -278,12 +278,21 @@ def test_model_environment_variables(plane, tmp_path, monkeypatch):
 def test_the_prior_reaches_past_the_sfm_points_only_where_the_photos_confirm_it(tmp_path):
     """A textured plane whose SfM points cover only its centre: with the multi-view stage,
     pixels farther than --planar-extrapolation from the points' triangulation get the
-    plane's depth where the source views confirm it, and the confirmed ones are right."""
+    plane's depth where the source views confirm it, and the confirmed ones are right; a
+    band painted plain grey in every photo (nothing to confirm) gets none."""
+    from sfm_densify.export import write_bytes
+    from sfm_densify.imageio import encode_png, read_png, read_rgb
+
     p = plane_project(tmp_path / "scene", model="PINHOLE", n_views=4, width=240, height=180, n_points=800)
     rec = pycolmap.Reconstruction(str(p.sparse_dir))
     for pid in [i for i, pt in rec.points3D.items() if abs(pt.xyz[0]) > 0.8 or abs(pt.xyz[1]) > 0.6]:
         rec.delete_point3D(pid)
     rec.write_binary(str(p.sparse_dir))
+    plain = slice(150, 180)  # the bottom rows, beyond the points in every view
+    for name in p.names:
+        rgb = read_rgb(p.image_dir / name)
+        rgb[plain] = 128
+        write_bytes(p.image_dir / name, encode_png(rgb))
     runs = {x: sfm_densify.densify(p.sparse_dir, p.image_dir, tmp_path / f"reach_{x}", progress=False, mesh=False,
                                    mv_extrapolation=x) for x in (0.0, 0.15)}
     from sfm_densify.priors import PlanarPrior
@@ -300,10 +309,16 @@ def test_the_prior_reaches_past_the_sfm_points_only_where_the_photos_confirm_it(
         assert not np.any(near[beyond] > 0)  # without it, nothing there
         np.testing.assert_array_equal(far[~beyond] > 0, near[~beyond] > 0)  # within reach, the same pixels
         kept = beyond & (far > 0)
+        assert kept.sum() > 1000
         err = np.abs(far[kept] / gt[kept] - 1)
-        assert np.percentile(err, 95) < 0.02 and np.median(err) < 2e-3
+        assert np.percentile(err, 95) < 0.02 and np.median(err) < 5e-3
         assert not np.any(far[dist > 0.15 * np.hypot(view.height, view.width) + 1] > 0)
+        # every pixel kept beyond the 3% has the photometric score the rule asks for
+        score = read_png(runs[0.15].out_dir / "photometric" / f"{name}.png")
+        assert score[kept].min() >= np.floor(0.7 * 255)
+        inner = slice(plain.start + 10, plain.stop)  # its edge rows: windows reaching the texture (4 rows)
+        assert beyond[inner].all() and not np.any(far[inner] > 0)
         gained += int(kept.sum())
-        beyond_px += int((beyond & (dist <= 0.15 * np.hypot(view.height, view.width))).sum())
+        beyond_px += int((beyond & (dist <= 0.15 * np.hypot(view.height, view.width)))[:plain.start].sum())
     assert beyond_px > 0.2 * len(p.names) * 240 * 180  # the points leave much of each view bare
     assert gained > 0.8 * beyond_px

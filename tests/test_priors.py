@@ -304,6 +304,7 @@ def test_pixels_beyond_the_prior_s_reach_keep_a_depth_only_where_the_photos_conf
     d = DepthConfig(multiview=True, planar_extrapolation=0.03, mv_extrapolation=0.15, mv_extrapolation_ncc=0.7)
     assert planar_reach(d) == 0.15 and planar_reach(DepthConfig(planar_extrapolation=0.03)) == 0.03
     assert planar_reach(DepthConfig(multiview=True, mv_extrapolation=0.0, planar_extrapolation=0.03)) == 0.03
+    assert planar_reach(DepthConfig(multiview=True, planar_extrapolation=0.2)) == 0.2  # the wider one wins
     H, W = 60, 80  # reach 0.03 x 100 = 3 px
     sparse = np.zeros((H, W))
     sparse[20, 20] = sparse[20, 40] = sparse[40, 40] = sparse[40, 20] = 2.0
@@ -313,6 +314,8 @@ def test_pixels_beyond_the_prior_s_reach_keep_a_depth_only_where_the_photos_conf
     score[:, 50:] = 0.8  # confirmed on the right (the hull ends at x = 40, the wider reach at 55)
     score[30, 8] = 0.9  # and one pixel on the left: a patch smaller than BEYOND_REACH_MIN_AREA
     out, n_beyond = drop_unconfirmed(depth, score, prior.extrapolation, d)
+    masked, n_masked = drop_unconfirmed(depth, score, prior.extrapolation, d, keep=np.arange(W) < 52)
+    assert n_masked == int(prior.valid[:, 50:52].sum()) and not np.any(masked[:, 52:] > 0)
     # the pixels the prior reaches with --planar-extrapolation alone, exactly
     np.testing.assert_array_equal(out[:, :50] > 0, PlanarPrior(max_extrapolation=0.03).predict(None, sparse).valid[:, :50])
     assert np.all(out[20:41, 20:41] == 2.0) and out[30, 42] == 2.0  # inside, and 2 px beyond: kept

@@ -155,6 +155,8 @@ def test_pipeline_gives_the_sky_no_depth(street, tmp_path):
         res = sfm_densify.densify(project / "sparse" / "0", project / "images", outs[on], preset="fast",
                                   sky_mask=on, progress=False)
         assert ("sky" in res.report["depth"]) == on
+    import cv2
+
     # the default preset masks before its multi-view stage, which never gives a masked pixel depth
     default = tmp_path / "sky_default"
     sfm_densify.densify(project / "sparse" / "0", project / "images", default, preset="default", progress=False)
@@ -168,12 +170,11 @@ def test_pipeline_gives_the_sky_no_depth(street, tmp_path):
         d_default = np.load(default / "depth" / f"{name}.npy")
         # masked (fast's prior reached there, the mask took it): no depth in default either
         assert not np.any((d_default > 0) & (d_on == 0) & (d_off > 0))
-        # and the default's wider reach (--mv-extrapolation) confirms no sky
         # and its wider reach (--mv-extrapolation) confirms no sky, but at silhouettes (a
-        # window on the roof edge: 1-5 pixels per view here, within 2 px of a surface)
-        import cv2
+        # window on the roof edge: 0-5 pixels per view here, within 2 px of a surface)
         near_surface = cv2.dilate(surf.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        assert not np.any((d_default > 0) & sky & (d_off == 0) & ~near_surface)
+        reached_sky = (d_default > 0) & sky & (d_off == 0)
+        assert not np.any(reached_sky & ~near_surface) and reached_sky.sum() <= 10
         sky_px += int((sky & (d_off > 0)).sum())
         sky_kept += int((sky & (d_on > 0)).sum())
         surf_px += int((surf & (d_off > 0)).sum())

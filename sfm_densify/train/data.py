@@ -151,7 +151,9 @@ def draw_sparse(image: Optional[np.ndarray], depth: np.ndarray, K: np.ndarray, r
 def coarse_depth(image: np.ndarray, sparse: np.ndarray) -> np.ndarray:
     """The pipeline's coarse depth for a frame: embedded planar prior + Poisson alignment
     (as :func:`sfm_densify.pipeline.densify_view` makes it with the default preset: the
-    prior's plain linear interpolation, as the shipped LDCM-small was trained)."""
+    prior's plain linear interpolation, as the shipped LDCM-small was trained; its reach
+    beyond the SfM points is ``--planar-extrapolation``'s 3%, where the default preset's
+    multi-view stage now has the prior reach 15%, ``--mv-extrapolation``)."""
     from ..align import poisson_align
     from ..priors import PlanarPrior, relative_depth_from_prior
 
