@@ -132,6 +132,9 @@ class MultiViewParams:
         with the lowest cost, where that is at most 1 - ``long_range_min_ncc`` (0 passes:
         off). Costs are 1 - NCC plus ``few_sources_penalty`` where one source sees the
         window.
+    distinct_factors : factors the final depth is scaled by to measure how distinct its
+        cost minimum is (:attr:`MultiViewResult.distinct`, window of the last round, at
+        the working resolution); empty: not measured (3 more evaluations of the cost).
     view_planes, view_plane_share : at most ``view_planes`` planes fitted to the plane
         sweep's accepted depths of the view (:func:`view_planes`), each with at least
         ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
@@ -177,6 +180,7 @@ class MultiViewParams:
     long_range_window: int = 5
     poor_ncc: float = 0.5
     long_range_min_ncc: float = 0.7
+    distinct_factors: tuple = ()
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
@@ -217,12 +221,17 @@ class SourceView:
 @dataclass
 class MultiViewResult:
     """Per-view output: ``depth`` (H, W) float32 (0 = none), ``score`` (H, W) float32
-    photometric score in [0, 1], ``timings`` (s) and ``info`` (counts)."""
+    photometric score in [0, 1], ``timings`` (s) and ``info`` (counts); ``distinct`` (H, W)
+    float32 where ``MultiViewParams.distinct_factors`` asks for it (else None): how much
+    more the cost is at the depth scaled by those factors (the lowest of them) than at
+    the depth itself, in cost units (1 - NCC); small or negative where the photos match
+    other depths about as well (uniform paint, repeated texture)."""
 
     depth: np.ndarray
     score: np.ndarray
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    distinct: Optional[np.ndarray] = None
 
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:
@@ -1143,6 +1152,24 @@ def relative_poses(cam_from_world: np.ndarray, sources: list[SourceView]) -> lis
     return rel
 
 
+def _distinctness(level: _Level, depth: np.ndarray, params: MultiViewParams) -> np.ndarray:
+    """(h, w) float32: the lowest cost of ``depth`` scaled by each of
+    ``params.distinct_factors``, less the cost of ``depth`` itself (the last round's
+    window), at the level's resolution."""
+    level.set_window(params.round_windows[-1])
+    h, w = level.h, level.w
+    own = np.empty((h, w), np.float32)
+    cost = np.empty((h, w), np.float32)
+    ncc = np.empty((h, w), np.float32)
+    textured = np.empty((h, w), np.bool_)
+    level.evaluate(depth, params, own, ncc, textured)
+    lowest = np.full((h, w), np.inf, np.float32)
+    for f in params.distinct_factors:
+        level.evaluate((depth * np.float32(f)).astype(np.float32), params, cost, ncc, textured)
+        np.minimum(lowest, cost, out=lowest)
+    return (lowest - own).astype(np.float32)
+
+
 def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                  sources: list[SourceView], params: MultiViewParams = MultiViewParams(),
                  sparse_depth: Optional[np.ndarray] = None, planes: Optional[ScenePlanes] = None) -> MultiViewResult:
@@ -1247,8 +1274,11 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
     score = cv2.resize(np.where(textured_h, ncc_h, 0.0).astype(np.float32), (W, H),
                        interpolation=cv2.INTER_NEAREST)
     score[out <= 0] = 0.0
+    distinct = None
+    if params.distinct_factors:
+        distinct = cv2.resize(_distinctness(half, d_h, params), (W, H), interpolation=cv2.INTER_NEAREST)
     timings["total"] = time.perf_counter() - t0
     return MultiViewResult(out, score, timings=timings,
                            info={"sources": len(sources), "textured_share": float(textured_h.mean()),
-                                 "planes": n_planes, "view_planes": n_view_planes})
+                                 "planes": n_planes, "view_planes": n_view_planes}, distinct=distinct)
 

@@ -259,18 +259,33 @@ def planar_reach(d: DepthConfig) -> float:
     return max(d.planar_extrapolation, d.mv_extrapolation) if d.multiview else d.planar_extrapolation
 
 
+def _confirms_beyond_reach(d: DepthConfig) -> bool:
+    """Whether the multi-view stage judges pixels beyond ``--planar-extrapolation``
+    (:func:`drop_unconfirmed`): the built-in planar prior reaches farther."""
+    return d.multiview and d.prior == "planar" and planar_reach(d) > d.planar_extrapolation
+
+
+#: a confirmed pixel beyond ``--planar-extrapolation`` must cost at least this much less
+#: (1 - NCC) at its depth than at its depth scaled by each of BEYOND_REACH_DISTINCT_FACTORS
+#: (a distinct minimum, as the plane sweep asks): on lund a parked car's paint, below the
+#: SfM points, matched the far street's depth and others about as well
+BEYOND_REACH_MIN_DISTINCT = 0.05
+BEYOND_REACH_DISTINCT_FACTORS = (0.8, 1.25)
+
 #: a connected patch of confirmed pixels beyond ``--planar-extrapolation`` smaller than this
 #: share of the view's pixels loses its depth (on lund a patch of a few hundred pixels at a
 #: dormer's edge against the sky took a facade's depth 4x too far)
 BEYOND_REACH_MIN_AREA = 0.0005
 
 def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray, d: DepthConfig,
-                     keep: Optional[np.ndarray] = None) -> tuple[np.ndarray, int]:
+                     keep: Optional[np.ndarray] = None,
+                     distinct: Optional[np.ndarray] = None) -> tuple[np.ndarray, int]:
     """No depth beyond ``--planar-extrapolation`` from the triangulation of the view's SfM
     points, except where the photos confirm it: a multi-view score of at least
-    ``--mv-extrapolation-ncc``, in connected patches (8-neighbours) of at least
-    :data:`BEYOND_REACH_MIN_AREA` of the view. Pixels within ``--planar-extrapolation``
-    are left as they are.
+    ``--mv-extrapolation-ncc`` at a distinct cost minimum (``distinct`` at least
+    :data:`BEYOND_REACH_MIN_DISTINCT`, where given), in connected patches (8-neighbours)
+    of at least :data:`BEYOND_REACH_MIN_AREA` of the view. Pixels within
+    ``--planar-extrapolation`` are left as they are.
 
     Parameters
     ----------
@@ -281,6 +296,9 @@ def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.nda
         (:attr:`~sfm_densify.priors.PriorOutput.extrapolation` of the planar prior).
     keep : (H, W) bool, optional: the pixels that may have a depth at all (a user mask),
         applied before the patches are measured.
+    distinct : (H, W) float32, optional: how much more the cost is at the depth scaled
+        by :data:`BEYOND_REACH_DISTINCT_FACTORS` than at the depth
+        (:attr:`~sfm_densify.multiview.MultiViewResult.distinct`), cost units.
 
     Returns
     -------
@@ -292,6 +310,8 @@ def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.nda
     # the planar prior's own test of its reach, with --planar-extrapolation
     beyond = ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
     kept = beyond & (score >= d.mv_extrapolation_ncc) & (depth > 0)
+    if distinct is not None:
+        kept &= distinct >= BEYOND_REACH_MIN_DISTINCT
     if keep is not None:
         kept &= keep
     _, label, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
@@ -768,10 +788,11 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
         timings["sky"] = time.perf_counter() - t0
     if dcfg.multiview:
         t0 = time.perf_counter()
-        depth_sfm, score, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources,
-                                                       job.planes)
-        if dcfg.prior == "planar" and vd.extrapolation is not None and planar_reach(dcfg) > dcfg.planar_extrapolation:
-            depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg, keep=mask)
+        depth_sfm, score, distinct, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg,
+                                                                 job.sources, job.planes)
+        if _confirms_beyond_reach(dcfg) and vd.extrapolation is not None:
+            depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg, keep=mask,
+                                                   distinct=distinct)
             score = np.where(depth_sfm > 0, score, np.float32(0))
             mv_info["beyond_reach"] = n_beyond / depth_sfm.size
         score_png = export.encode_png(np.round(score * 255).astype(np.uint8))
@@ -813,6 +834,7 @@ def multiview_params(d: DepthConfig) -> MultiViewParams:
 
     rounds = len(MultiViewParams.round_scales)
     return MultiViewParams(window=d.mv_window + 2,
+                           distinct_factors=BEYOND_REACH_DISTINCT_FACTORS if _confirms_beyond_reach(d) else (),
                            round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
                            sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes,
@@ -866,7 +888,9 @@ class _SourceImages:
 
     def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
                cfg: DensifyConfig, source_ids: list, planes=None):
-        """(refined depth (SfM units), photometric score, report entry)."""
+        """(refined depth (SfM units), photometric score, distinctness of its cost
+        minimum or None (:attr:`~sfm_densify.multiview.MultiViewResult.distinct`), report
+        entry)."""
         from .multiview import refine_depth
 
         sources, names, problems = [], [], []
@@ -881,14 +905,14 @@ class _SourceImages:
             if problems:
                 note = "no neighbouring image could be read: " + "; ".join(problems)
             logger.warning("multi-view stage: %s keeps its input depth: %s", view.name, note)
-            return depth, np.zeros(depth.shape, np.float32), {"sources": [], "note": note}
+            return depth, np.zeros(depth.shape, np.float32), None, {"sources": [], "note": note}
         res = refine_depth(image, depth, view.K, view.cam_from_world, sources, multiview_params(cfg.depth),
                            sparse_depth=sparse_depth, planes=planes)
         info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0),
                 "view_planes": res.info.get("view_planes", 0)}
         if problems:
             info["note"] = "unreadable neighbours left out: " + "; ".join(problems)
-        return res.depth, res.score, info
+        return res.depth, res.score, res.distinct, info
 
 
 def _settings(cfg: DensifyConfig) -> dict:

@@ -462,3 +462,27 @@ def test_fused_window_means_equal_opencv_box_filter_of_the_warped_products(k, sh
                   + b * ((1 - a) * im[v0 + 1, u0] + a * im[v0 + 1, u0 + 1]))
         np.testing.assert_allclose(products[n, ..., 0][ok], direct, atol=1e-3)
         np.testing.assert_allclose(products[n, ..., 2][ok], direct * ref[ok], rtol=1e-5, atol=1e-2)
+
+
+def test_distinctness_is_high_at_the_true_depth_of_a_textured_plane_and_zero_without_texture():
+    views = render_views(scene(quad(-8, 8, -6, 6, 5.0)), CENTERS)
+    ref = views[1]
+    params = MultiViewParams(distinct_factors=(0.8, 1.25))
+    res = refine_depth(ref.rgb, ref.depth, ref.K, ref.cam_from_world, _sources(views, 1), params)
+    assert res.distinct.shape == ref.depth.shape and res.distinct.dtype == np.float32
+    assert np.median(_inner(res.distinct)) > 0.3  # 20% off the plane matches far worse
+    assert refine_depth(ref.rgb, ref.depth, ref.K, ref.cam_from_world, _sources(views, 1)).distinct is None
+    flat = [dataclasses.replace(v, rgb=np.full_like(v.rgb, 128)) for v in views]
+    res = refine_depth(flat[1].rgb, ref.depth, ref.K, ref.cam_from_world, _sources(flat, 1), params)
+    assert np.all(res.distinct == 0)  # texture-less: every depth costs the same
+
+
+def test_the_default_preset_measures_distinctness_only_where_pixels_beyond_reach_are_judged():
+    from sfm_densify.config import DensifyConfig, DepthConfig
+    from sfm_densify.pipeline import BEYOND_REACH_DISTINCT_FACTORS, multiview_params
+
+    resolved = DensifyConfig.from_preset("default").resolved().depth
+    assert multiview_params(resolved).distinct_factors == BEYOND_REACH_DISTINCT_FACTORS
+    off = DensifyConfig.from_preset("default", mv_extrapolation=0.0).resolved().depth
+    assert multiview_params(off).distinct_factors == ()
+    assert multiview_params(DepthConfig()).distinct_factors == ()

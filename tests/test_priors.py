@@ -316,6 +316,11 @@ def test_pixels_beyond_the_prior_s_reach_keep_a_depth_only_where_the_photos_conf
     out, n_beyond = drop_unconfirmed(depth, score, prior.extrapolation, d)
     masked, n_masked = drop_unconfirmed(depth, score, prior.extrapolation, d, keep=np.arange(W) < 52)
     assert n_masked == int(prior.valid[:, 50:52].sum()) and not np.any(masked[:, 52:] > 0)
+    # a confirmed pixel whose cost minimum is not distinct (other depths match as well) loses it
+    distinct = np.where(np.arange(H)[:, None] < 30, 0.5, 0.01).astype(np.float32) * np.ones((H, W), np.float32)
+    flat_min, n_distinct = drop_unconfirmed(depth, score, prior.extrapolation, d, distinct=distinct)
+    assert np.all(flat_min[30:, 50:] == 0) and np.all(flat_min[:30, 50:][prior.valid[:30, 50:]] == 2.0)
+    assert n_distinct == int(prior.valid[:30, 50:].sum())
     # the pixels the prior reaches with --planar-extrapolation alone, exactly
     np.testing.assert_array_equal(out[:, :50] > 0, PlanarPrior(max_extrapolation=0.03).predict(None, sparse).valid[:, :50])
     assert np.all(out[20:41, 20:41] == 2.0) and out[30, 42] == 2.0  # inside, and 2 px beyond: kept
