@@ -270,7 +270,8 @@ class DepthConfig(_Section):
         0.15, "Multi-view stage with the built-in planar prior: the prior's depth is carried this far "
               "beyond the triangulation of the view's SfM points (the wider of this and "
               "--planar-extrapolation), and a pixel beyond --planar-extrapolation keeps a depth only where "
-              "the photometric search confirms it: a score of at least --mv-extrapolation-ncc, in a "
+              "the photometric search confirms it: a score of at least --mv-extrapolation-ncc at a distinct "
+              "cost minimum (0.8x and 1.25x the depth cost at least 0.05 more, in 1 - NCC), in a "
               "connected patch of at least 0.05% of the view. For walls above the objects and ground near "
               "the camera that hold no SfM point. 0 (or at most --planar-extrapolation): off.",
         unit="fraction of the image diagonal", minimum=0.0)
