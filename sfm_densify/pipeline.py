@@ -253,9 +253,10 @@ def _providers(device: str) -> Optional[list[str]]:
 
 def planar_reach(d: DepthConfig) -> float:
     """How far beyond the triangulation of a view's SfM points the planar prior's depth
-    goes (fraction of the image diagonal): ``--mv-extrapolation`` with the multi-view
-    stage, which then keeps the pixels beyond ``--planar-extrapolation`` only where the
-    photos confirm them (:func:`drop_unconfirmed`)."""
+    goes (fraction of the image diagonal): with the multi-view stage the wider of
+    ``--mv-extrapolation`` and ``--planar-extrapolation``, and the stage then keeps the
+    pixels beyond ``--planar-extrapolation`` only where the photos confirm them
+    (:func:`drop_unconfirmed`); without it ``--planar-extrapolation``."""
     return max(d.planar_extrapolation, d.mv_extrapolation) if d.multiview else d.planar_extrapolation
 
 
@@ -276,6 +277,7 @@ BEYOND_REACH_DISTINCT_FACTORS = (0.8, 1.25)
 #: share of the view's pixels loses its depth (on lund a patch of a few hundred pixels at a
 #: dormer's edge against the sky took a facade's depth 4x too far)
 BEYOND_REACH_MIN_AREA = 0.0005
+
 
 def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray, d: DepthConfig,
                      keep: Optional[np.ndarray] = None,
