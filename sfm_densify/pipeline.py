@@ -31,7 +31,7 @@ import hashlib
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Optional, Union
 
@@ -279,6 +279,14 @@ BEYOND_REACH_DISTINCT_FACTORS = (0.8, 1.25)
 BEYOND_REACH_MIN_AREA = 0.0005
 
 
+def beyond_reach(extrapolation: np.ndarray, d: DepthConfig) -> np.ndarray:
+    """(H, W) bool: the pixels farther than ``--planar-extrapolation`` from the
+    triangulation of the view's SfM points, by the planar prior's own test of its reach
+    (``extrapolation``: :attr:`~sfm_densify.priors.PriorOutput.extrapolation`, pixels)."""
+    h, w = extrapolation.shape
+    return ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
+
+
 def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.ndarray, d: DepthConfig,
                      keep: Optional[np.ndarray] = None,
                      distinct: Optional[np.ndarray] = None) -> tuple[np.ndarray, int]:
@@ -309,8 +317,9 @@ def drop_unconfirmed(depth: np.ndarray, score: np.ndarray, extrapolation: np.nda
     import cv2
 
     h, w = depth.shape
-    # the planar prior's own test of its reach, with --planar-extrapolation
-    beyond = ~(extrapolation <= d.planar_extrapolation * np.hypot(h, w))
+    beyond = beyond_reach(extrapolation, d)
+    if not beyond.any():
+        return depth, 0
     kept = beyond & (score >= d.mv_extrapolation_ncc) & (depth > 0)
     if distinct is not None:
         kept &= distinct >= BEYOND_REACH_MIN_DISTINCT
@@ -790,9 +799,12 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
         timings["sky"] = time.perf_counter() - t0
     if dcfg.multiview:
         t0 = time.perf_counter()
-        depth_sfm, score, distinct, mv_info = ctx.sources.refine(view, image, depth_sfm, sparse.depth, ctx.cfg,
-                                                                 job.sources, job.planes)
-        if _confirms_beyond_reach(dcfg) and vd.extrapolation is not None:
+        judged = _confirms_beyond_reach(dcfg) and vd.extrapolation is not None
+        # the distinctness is needed only where some pixel lies beyond the reach
+        depth_sfm, score, distinct, mv_info = ctx.sources.refine(
+            view, image, depth_sfm, sparse.depth, ctx.cfg, job.sources, job.planes,
+            distinct=judged and bool(beyond_reach(vd.extrapolation, dcfg).any()))
+        if judged:
             depth_sfm, n_beyond = drop_unconfirmed(depth_sfm, score, vd.extrapolation, dcfg, keep=mask,
                                                    distinct=distinct)
             score = np.where(depth_sfm > 0, score, np.float32(0))
@@ -889,10 +901,10 @@ class _SourceImages:
         return SourceView(self._grey[image_id], v.K, v.cam_from_world)
 
     def refine(self, view: View, image: np.ndarray, depth: np.ndarray, sparse_depth: np.ndarray,
-               cfg: DensifyConfig, source_ids: list, planes=None):
+               cfg: DensifyConfig, source_ids: list, planes=None, distinct: bool = True):
         """(refined depth (SfM units), photometric score, distinctness of its cost
-        minimum or None (:attr:`~sfm_densify.multiview.MultiViewResult.distinct`), report
-        entry)."""
+        minimum or None (:attr:`~sfm_densify.multiview.MultiViewResult.distinct`; not
+        measured with ``distinct`` False), report entry)."""
         from .multiview import refine_depth
 
         sources, names, problems = [], [], []
@@ -908,7 +920,10 @@ class _SourceImages:
                 note = "no neighbouring image could be read: " + "; ".join(problems)
             logger.warning("multi-view stage: %s keeps its input depth: %s", view.name, note)
             return depth, np.zeros(depth.shape, np.float32), None, {"sources": [], "note": note}
-        res = refine_depth(image, depth, view.K, view.cam_from_world, sources, multiview_params(cfg.depth),
+        params = multiview_params(cfg.depth)
+        if not distinct:
+            params = replace(params, distinct_factors=())
+        res = refine_depth(image, depth, view.K, view.cam_from_world, sources, params,
                            sparse_depth=sparse_depth, planes=planes)
         info = {"sources": names, "textured": res.info.get("textured_share"), "planes": res.info.get("planes", 0),
                 "view_planes": res.info.get("view_planes", 0)}
