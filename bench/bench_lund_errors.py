@@ -7,8 +7,8 @@ Usage::
 ``OUT`` is a finished run of ``../shared/data/photos/lund`` with 10% of the tracks withheld
 at ``--seed`` (``python bench/bench_realdata.py --sets lund`` writes them under
 ``runs/realdata/lund/<preset>_s<seed>``). Prints REL, delta1 and each group's share of the
-summed relative error: by track length, by the point's reprojection error, for the
-observations off by more than a factor 1.25 (delta1 failures), and for the withheld
+summed relative error: by track length, by the point's reprojection error, by the fusion
+confidence at the observation (``OUT/confidence``), for the observations off by more than a factor 1.25 (delta1 failures), and for the withheld
 points whose observations err in opposite directions (too far in one image, too near in
 another: a wrong reference, which no depth map can match in both). ``--baseline`` scores
 a second output at the same observations. Skips when the data set is absent.
@@ -30,10 +30,12 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photos"
 def withheld_observations(out: Path, seed: int) -> dict:
     """Per withheld observation of the views that ``out`` holds a depth map of: view
     name, reference depth (output units), predicted depth (0 = none), point id, track
-    length and reprojection error (px), as arrays."""
+    length, reprojection error (px) and fusion confidence (0-255, -1 without the PNG), as
+    arrays."""
     import json
 
     from sfm_densify.geometry import sample_at
+    from sfm_densify.imageio import read_png
     from sfm_densify.scene import iter_views, read_reconstruction
     from sfm_densify.sparse import heldout_point_ids, observations
     from sfm_densify.workspace import Workspace
@@ -44,7 +46,7 @@ def withheld_observations(out: Path, seed: int) -> dict:
     rec = read_reconstruction(DATA / "sparse" / "0")
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
     ws = Workspace(out)
-    cols = {k: [] for k in ("view", "ref", "pred", "point", "track", "reproj")}
+    cols = {k: [] for k in ("view", "ref", "pred", "point", "track", "reproj", "confidence")}
     for view, _, _ in iter_views(rec):
         if view is None:
             continue
@@ -57,6 +59,8 @@ def withheld_observations(out: Path, seed: int) -> dict:
         cols["view"].append([view.name] * len(z))
         cols["ref"].append(z * scale)
         cols["pred"].append(sample_at(np.load(npy), uv)[0])
+        conf = ws.confidence_path(view.name)
+        cols["confidence"].append(sample_at(read_png(conf), uv)[0] if conf.exists() else np.full(len(z), -1.0))
         cols["point"].append(pid)
         cols["track"].append([rec.points3D[int(i)].track.length() for i in pid])
         cols["reproj"].append([rec.points3D[int(i)].error for i in pid])
@@ -94,6 +98,9 @@ def main(argv=None) -> int:
               for name, lo, hi in (("2", 2, 2), ("3", 3, 3), ("4-5", 4, 5), ("6+", 6, 10 ** 6))]
     groups += [(f"reprojection {lo}-{hi} px", (o["reproj"] >= lo) & (o["reproj"] < hi))
                for lo, hi in ((0, 0.5), (0.5, 1), (1, 2), (2, 99))]
+    # the fusion confidence at the observation (uint8 PNG, 0 = filtered out by fusion)
+    groups += [(f"confidence {name}", (o["confidence"] >= lo) & (o["confidence"] <= hi))
+               for name, lo, hi in (("0 (not fused)", 0, 0), ("1-127", 1, 127), ("128-255", 128, 255))]
     groups += [("delta1 failures: too far", far), ("delta1 failures: too near", near),
                ("points too far and too near", np.isin(o["point"], both))]
     print(f"{'group':30s} {'obs':>5s} {'share':>6s} {'REL':>7s} {'of REL sum':>10s}"
