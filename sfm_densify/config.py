@@ -165,8 +165,8 @@ class DepthConfig(_Section):
               "weight is divided by e for every this much colour step (the largest on the straight "
               "line from the pixel to the point, each step divided by 1 + half the median "
               "gradient around it, so texture counts little), so a point behind an image edge, on "
-              "another surface, hardly counts. 0 = plain linear interpolation (the default preset, "
-              "whose multi-view stage finds the edges; 5 in fast).",
+              "another surface, hardly counts. 0 = plain linear interpolation. 5 in fast; 4 in the "
+              "default preset, whose multi-view stage refines the edges further.",
         unit="CIELAB colour difference, 8-bit scale", minimum=0.0)
     refiner: Union[str, Path, Any, None] = option(
         None, "Refiner of the aligned depth: 'none' (the aligned depth is the result), 'ldcm-small' (the "
@@ -530,14 +530,16 @@ def option_fields() -> list[tuple[str, dataclasses.Field]]:
 
 
 #: Named presets. ``fast``: the embedded planar prior (edge-aware), Poisson alignment, no
-#: refiner, no multi-view stage. ``default`` (what a plain run uses): the planar prior's
-#: plain linear interpolation, the multi-view photometric stage, the triangulation-angle
-#: filter and the single-view rule in fusion.
+#: refiner, no multi-view stage. ``default`` (what a plain run uses): the planar prior,
+#: edge-aware with a sharper gate, the multi-view photometric stage, the
+#: triangulation-angle filter and the single-view rule in fusion.
 PRESETS: dict[str, DensifyConfig] = {
     "fast": DensifyConfig(preset="fast"),
-    # planar_edge_softness 0: the multi-view stage finds the edges from the photos, and
-    # started from the edge-gated coarse depth it measured no better (README, Measured)
-    "default": DensifyConfig(depth=DepthConfig(multiview=True, planar_edge_softness=0.0),
+    # planar_edge_softness 4: where the photos give no evidence (weak texture, surfaces seen
+    # by one source) the multi-view stage keeps the prior, so the prior's edges stay; 4
+    # measured better than plain interpolation everywhere, 3 and 5 each worse somewhere
+    # (README, Measured)
+    "default": DensifyConfig(depth=DepthConfig(multiview=True, planar_edge_softness=4.0),
                              fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True,
                                                  visibility_filter=True, free_space_tol=0.02),
                              preset="default"),

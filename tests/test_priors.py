@@ -182,9 +182,12 @@ def test_planar_edge_softness_option_reaches_the_prior():
         assert prior.edge_softness == softness
         errs[softness] = np.abs(prior.predict(image, sparse).values - gt)[gap].mean()
     assert errs[0.0] > 0.7 and errs[3.0] < 0.2 * errs[0.0]
-    # the presets: edge-aware in fast, plain linear in default
+    # the presets: edge-aware in both, with a sharper gate in default; its prior mends
+    # the smeared gap as well
     assert make_prior(DensifyConfig.from_preset("fast").resolved()).edge_softness == 5.0
-    assert make_prior(DensifyConfig.from_preset("default").resolved()).edge_softness == 0.0
+    default_prior = make_prior(DensifyConfig.from_preset("default").resolved())
+    assert default_prior.edge_softness == 4.0
+    assert np.abs(default_prior.predict(image, sparse).values - gt)[gap].mean() < 0.2 * errs[0.0]
     with pytest.raises(ConfigError, match="planar_edge_softness"):
         DensifyConfig.from_preset("default", planar_edge_softness=-1)
     with pytest.raises(ValueError, match="edge_softness"):
