@@ -132,6 +132,15 @@ class MultiViewParams:
         with the lowest cost, where that is at most 1 - ``long_range_min_ncc`` (0 passes:
         off). Costs are 1 - NCC plus ``few_sources_penalty`` where one source sees the
         window.
+    edge_shifts, edge_window, edge_margin, edge_min_ncc, edge_ratio : after the rounds,
+        pixels near a depth edge (the depth within 3 pixels of them, working resolution,
+        varies by more than a factor ``edge_ratio``) may take the depth of the pixel
+        ``edge_shifts`` away (up, down, left, right) where its cost in a small
+        ``edge_window`` window is lower by ``edge_margin`` at an NCC of at least
+        ``edge_min_ncc`` (:func:`_sharpen_depth_edges`; empty shifts: off). The rounds'
+        windows (7 and 5 at half resolution) straddle a depth edge over several pixels,
+        and the nearer surface, often the better textured, wins them: silhouettes grew
+        by up to 4 full-resolution pixels.
     distinct_factors : factors the final depth is scaled by to measure how distinct its
         cost minimum is (:attr:`MultiViewResult.distinct`, window of the last round, at
         the working resolution); empty: not measured (3 more evaluations of the cost).
@@ -180,6 +189,11 @@ class MultiViewParams:
     long_range_window: int = 5
     poor_ncc: float = 0.5
     long_range_min_ncc: float = 0.7
+    edge_shifts: tuple = (1, 2, 3)
+    edge_window: int = 3
+    edge_margin: float = 0.02
+    edge_min_ncc: float = 0.5
+    edge_ratio: float = 1.1
     distinct_factors: tuple = ()
 
     def __post_init__(self) -> None:
@@ -200,6 +214,13 @@ class MultiViewParams:
         for n in tuple(self.round_directions) + (self.sfm_directions,):
             if n not in (4, 8):
                 raise ValueError(f"shift directions must be 4 or 8, got {n}")
+        if self.edge_shifts:
+            if not all(isinstance(k, (int, np.integer)) and k > 0 for k in self.edge_shifts):
+                raise ValueError(f"edge_shifts must be positive whole pixels, got {self.edge_shifts}")
+            if self.edge_window < 3 or self.edge_window % 2 == 0:
+                raise ValueError(f"edge_window must be odd and at least 3, got {self.edge_window}")
+            if not self.edge_ratio > 1.0:
+                raise ValueError(f"edge_ratio must be above 1, got {self.edge_ratio}")
 
 
 @dataclass
@@ -809,10 +830,67 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
         if r == 0 and params.long_range_passes and len(params.round_scales) > 1:
             # before a later round, which refines what it brings and scores it
             current = _propagate_to_poor_matches(level, current, params)
+    if params.edge_shifts:
+        sharpened = _sharpen_depth_edges(level, current, params)
+        moved = sharpened != current
+        if moved.any():  # the score at the depths it moved, in the last round's window
+            level.set_window(params.round_windows[-1])
+            level.evaluate(sharpened, params, cost, ncc, textured)
+            best_ncc = np.where(moved, ncc, best_ncc).astype(np.float32)
+        current = sharpened
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
     return current, best_ncc, textured
+
+
+def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
+    """Depth edges moved to where a small window places them.
+
+    A pixel near a depth edge (the depth in the 7 x 7 pixels around it varies by more
+    than a factor ``params.edge_ratio``) takes the depth of the pixel
+    ``params.edge_shifts`` away (up, down, left, right) whose cost in an
+    ``params.edge_window`` window (3 x 3) is the lowest, where that cost undercuts its own
+    by ``params.edge_margin`` at an NCC of at least ``params.edge_min_ncc``. The search's
+    windows straddle the edge, and the better textured side wins them; a small window
+    straddles it over fewer pixels but is noisy, hence the edge zone and the margin.
+
+    Parameters
+    ----------
+    level : the working resolution's :class:`_Level`.
+    current : (h, w) float32 depth at that resolution (camera z), 0 = none.
+    params : :class:`MultiViewParams` (the ``edge_*`` fields).
+
+    Returns
+    -------
+    (h, w) float32 depth; pixels away from depth edges as they were.
+    """
+    import cv2
+
+    current = np.ascontiguousarray(current, dtype=np.float32)
+    valid = current > 0
+    square = np.ones((7, 7), np.uint8)
+    highest = cv2.dilate(np.where(valid, current, np.float32(0)), square)
+    lowest = cv2.erode(np.where(valid, current, np.float32(np.inf)), square)
+    zone = valid & (highest > np.float32(params.edge_ratio) * lowest)
+    if not zone.any():
+        return current
+    h, w = current.shape
+    cost = np.empty((h, w), np.float32)
+    ncc = np.empty((h, w), np.float32)
+    textured = np.empty((h, w), np.bool_)
+    level.set_window(params.edge_window)
+    level.evaluate(current, params, cost, ncc, textured)
+    best_cost = np.where(zone, cost, -np.inf).astype(np.float32)  # -inf: outside the zone nothing wins
+    best = current.copy()
+    for k in params.edge_shifts:
+        for dy, dx in _DIRECTIONS[:4]:
+            hyp = _shifted(current, dy * k, dx * k)
+            level.evaluate(hyp, params, cost, ncc, textured)
+            take = (hyp > 0) & (cost + np.float32(params.edge_margin) < best_cost) & (ncc >= params.edge_min_ncc)
+            best_cost[take] = cost[take]
+            best[take] = hyp[take]
+    return best
 
 
 def _propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:

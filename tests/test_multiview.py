@@ -162,6 +162,43 @@ def test_long_range_propagation_changes_only_pixels_the_images_refute():
     np.testing.assert_allclose(out[changed], 5.0, rtol=1e-6)
 
 
+def test_a_silhouette_grown_by_3_pixels_is_put_back_on_the_true_edge_by_the_small_window():
+    """At the working resolution: a near plane before a far one, the near depth carried 3
+    pixels onto the far plane (as a straddling window leaves it). The edge pass gives
+    most of those pixels the far plane's depth again and changes no pixel farther from
+    the edge than the zone reaches; with the pass off nothing changes."""
+    from dataclasses import replace
+
+    from sfm_densify.multiview import _Level, _sharpen_depth_edges, _resize_depth, relative_poses
+
+    near = quad(-8, 0.0, -6, 6, 4.0, color=(0.8, 0.5, 0.4))
+    far = quad(-8, 8, -6, 6, 6.5, color=(0.4, 0.6, 0.8))
+    views = render_views(scene(near, far), CENTERS + ([0.0, 0.3, 0.0],))
+    ref = views[1]
+    srcs = _sources(views, 1)
+    params = MultiViewParams()
+    level = _Level(to_grey(ref.rgb), ref.K, srcs, relative_poses(ref.cam_from_world, srcs), 0.5, 3)
+    truth = _resize_depth(ref.depth, (level.h, level.w))
+    h = level.h
+    rows = slice(12, h - 12)
+    edge = int(np.argmax(truth[h // 2] > 5.0))
+    grown = truth.copy()
+    grown[:, edge:edge + 3] = truth[:, edge - 1:edge]  # the near plane's depth, 3 px too far right
+    out = _sharpen_depth_edges(level, grown, params)
+    band = np.abs(out[rows, edge:edge + 3] / truth[rows, edge:edge + 3] - 1) < 0.01
+    assert band.mean() > 0.8
+    # away from the edge (beyond the 7 x 7 zone of any changed depth) nothing moves
+    np.testing.assert_array_equal(out[:, : edge - 8], grown[:, : edge - 8])
+    np.testing.assert_array_equal(out[:, edge + 12:], grown[:, edge + 12:])
+    # the near plane keeps its depth up to the edge
+    assert np.mean(np.abs(out[rows, edge - 6:edge] / truth[rows, edge - 6:edge] - 1) < 0.01) > 0.95
+    np.testing.assert_array_equal(_sharpen_depth_edges(level, grown, replace(params, edge_shifts=())), grown)
+    with pytest.raises(ValueError, match="edge_window"):
+        MultiViewParams(edge_window=4)
+    with pytest.raises(ValueError, match="edge_shifts"):
+        MultiViewParams(edge_shifts=(0,))
+
+
 def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane():
     """The same wall with the sweep off: the plane fitted to its SfM points (given in the
     world frame) is tested as a hypothesis and wins; without it the prior stays."""
