@@ -831,12 +831,10 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
             # before a later round, which refines what it brings and scores it
             current = _propagate_to_poor_matches(level, current, params)
     if params.edge_shifts:
-        sharpened = _sharpen_depth_edges(level, current, params)
-        moved = sharpened != current
-        if moved.any():  # the score at the depths it moved, in the last round's window
-            level.set_window(params.round_windows[-1])
-            level.evaluate(sharpened, params, cost, ncc, textured)
-            best_ncc = np.where(moved, ncc, best_ncc).astype(np.float32)
+        sharpened, edge_ncc = _sharpen_depth_edges(level, current, params)
+        # a moved pixel's score is the NCC in the small window that placed it: in the last
+        # round's window an edge pixel's NCC is low whichever side it takes
+        best_ncc = np.where(sharpened != current, edge_ncc, best_ncc).astype(np.float32)
         current = sharpened
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
@@ -863,7 +861,8 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
 
     Returns
     -------
-    (h, w) float32 depth; pixels away from depth edges as they were.
+    (h, w) float32 depth, pixels away from depth edges as they were; (h, w) float32 NCC
+    in the small window at the depths taken (0 elsewhere).
     """
     import cv2
 
@@ -873,9 +872,10 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
     highest = cv2.dilate(np.where(valid, current, np.float32(0)), square)
     lowest = cv2.erode(np.where(valid, current, np.float32(np.inf)), square)
     zone = valid & (highest > np.float32(params.edge_ratio) * lowest)
-    if not zone.any():
-        return current
     h, w = current.shape
+    best_ncc = np.zeros((h, w), np.float32)
+    if not zone.any():
+        return current, best_ncc
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
     textured = np.empty((h, w), np.bool_)
@@ -890,7 +890,8 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
             take = (hyp > 0) & (cost + np.float32(params.edge_margin) < best_cost) & (ncc >= params.edge_min_ncc)
             best_cost[take] = cost[take]
             best[take] = hyp[take]
-    return best
+            best_ncc[take] = ncc[take]
+    return best, best_ncc
 
 
 def _propagate_to_poor_matches(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:

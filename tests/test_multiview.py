@@ -184,7 +184,8 @@ def test_a_silhouette_grown_by_3_pixels_is_put_back_on_the_true_edge_by_the_smal
     edge = int(np.argmax(truth[h // 2] > 5.0))
     grown = truth.copy()
     grown[:, edge:edge + 3] = truth[:, edge - 1:edge]  # the near plane's depth, 3 px too far right
-    out = _sharpen_depth_edges(level, grown, params)
+    out, score = _sharpen_depth_edges(level, grown, params)
+    assert np.all(score[out != grown] >= params.edge_min_ncc)
     band = np.abs(out[rows, edge:edge + 3] / truth[rows, edge:edge + 3] - 1) < 0.01
     assert band.mean() > 0.8
     # away from the edge (beyond the 7 x 7 zone of any changed depth) nothing moves
@@ -192,7 +193,7 @@ def test_a_silhouette_grown_by_3_pixels_is_put_back_on_the_true_edge_by_the_smal
     np.testing.assert_array_equal(out[:, edge + 12:], grown[:, edge + 12:])
     # the near plane keeps its depth up to the edge
     assert np.mean(np.abs(out[rows, edge - 6:edge] / truth[rows, edge - 6:edge] - 1) < 0.01) > 0.95
-    np.testing.assert_array_equal(_sharpen_depth_edges(level, grown, replace(params, edge_shifts=())), grown)
+    np.testing.assert_array_equal(_sharpen_depth_edges(level, grown, replace(params, edge_shifts=()))[0], grown)
     with pytest.raises(ValueError, match="edge_window"):
         MultiViewParams(edge_window=4)
     with pytest.raises(ValueError, match="edge_shifts"):
