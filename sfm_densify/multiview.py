@@ -831,11 +831,11 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
             # before a later round, which refines what it brings and scores it
             current = _propagate_to_poor_matches(level, current, params)
     if params.edge_shifts:
-        sharpened, edge_ncc = _sharpen_depth_edges(level, current, params)
-        # a moved pixel's score is the NCC in the small window that placed it: in the last
-        # round's window an edge pixel's NCC is low whichever side it takes
-        best_ncc = np.where(sharpened != current, edge_ncc, best_ncc).astype(np.float32)
-        current = sharpened
+        # a moved pixel keeps the score of its window before the move: in the last round's
+        # window an edge pixel matches poorly whichever side it takes (measured again there,
+        # standard recall at 2% fell 0.992 -> 0.989), and the small window's NCC, higher,
+        # let more edge pixels through fusion's single-view rule (precision 0.985 -> 0.975)
+        current = _sharpen_depth_edges(level, current, params)[0]
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
         current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
