@@ -842,6 +842,15 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
     return current, best_ncc, textured
 
 
+#: edge sharpening: a pixel moves only where the depth EDGE_BACKING px on its other side
+#: is within EDGE_SAME_SURFACE (relative) of its own; without it the object scene's thin
+#: pole (3 px at half resolution) lost its edge columns (objects' recall at 2% 0.995 ->
+#: 0.971); 4 px within 5% kept the pole but blocked most moves (weak_room REL 0.0565
+#: against 0.0560)
+EDGE_BACKING = 3
+EDGE_SAME_SURFACE = 0.1
+
+
 def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
     """Depth edges moved to where a small window places them.
 
@@ -851,7 +860,9 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
     ``params.edge_window`` window (3 x 3) is the lowest, where that cost undercuts its own
     by ``params.edge_margin`` at an NCC of at least ``params.edge_min_ncc``. The search's
     windows straddle the edge, and the better textured side wins them; a small window
-    straddles it over fewer pixels but is noisy, hence the edge zone and the margin.
+    straddles it over fewer pixels but is noisy, hence the edge zone and the margin. A
+    pixel moves only where its own surface goes on :data:`EDGE_BACKING` pixels the other
+    way, so that a structure thinner than that is not eaten from both sides.
 
     Parameters
     ----------
@@ -883,11 +894,16 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
     level.evaluate(current, params, cost, ncc, textured)
     best_cost = np.where(zone, cost, -np.inf).astype(np.float32)  # -inf: outside the zone nothing wins
     best = current.copy()
-    for k in params.edge_shifts:
-        for dy, dx in _DIRECTIONS[:4]:
+    for dy, dx in _DIRECTIONS[:4]:
+        # the pixel's own surface must go on behind it (EDGE_BACKING px the other way): a
+        # pixel of a structure thinner than that (a pole) keeps its depth
+        behind = _shifted(current, -dy * EDGE_BACKING, -dx * EDGE_BACKING)
+        backed = np.abs(behind - current) <= np.float32(EDGE_SAME_SURFACE) * current
+        for k in params.edge_shifts:
             hyp = _shifted(current, dy * k, dx * k)
             level.evaluate(hyp, params, cost, ncc, textured)
-            take = (hyp > 0) & (cost + np.float32(params.edge_margin) < best_cost) & (ncc >= params.edge_min_ncc)
+            take = (backed & (hyp > 0) & (cost + np.float32(params.edge_margin) < best_cost)
+                    & (ncc >= params.edge_min_ncc))
             best_cost[take] = cost[take]
             best[take] = hyp[take]
             best_ncc[take] = ncc[take]

@@ -194,6 +194,17 @@ def test_a_silhouette_grown_by_3_pixels_is_put_back_on_the_true_edge_by_the_smal
     # the near plane keeps its depth up to the edge
     assert np.mean(np.abs(out[rows, edge - 6:edge] / truth[rows, edge - 6:edge] - 1) < 0.01) > 0.95
     np.testing.assert_array_equal(_sharpen_depth_edges(level, grown, replace(params, edge_shifts=()))[0], grown)
+    # a pole (a near strip 2-4 px wide at this resolution) keeps its depth
+    pole = quad(-0.04, 0.04, -6, 6, 4.0, color=(0.8, 0.5, 0.4))
+    views = render_views(scene(pole, far), CENTERS + ([0.0, 0.3, 0.0],))
+    ref = views[1]
+    srcs = _sources(views, 1)
+    level = _Level(to_grey(ref.rgb), ref.K, srcs, relative_poses(ref.cam_from_world, srcs), 0.5, 3)
+    truth = _resize_depth(ref.depth, (level.h, level.w))
+    on_pole = truth < 5.0
+    assert 2 <= on_pole[h // 2].sum() <= 4
+    out, _ = _sharpen_depth_edges(level, truth, params)
+    np.testing.assert_array_equal(out[on_pole], truth[on_pole])
     with pytest.raises(ValueError, match="edge_window"):
         MultiViewParams(edge_window=4)
     with pytest.raises(ValueError, match="edge_shifts"):
