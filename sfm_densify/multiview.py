@@ -137,10 +137,11 @@ class MultiViewParams:
         varies by more than a factor ``edge_ratio``) may take the depth of the pixel
         ``edge_shifts`` away (up, down, left, right) where its cost in a small
         ``edge_window`` window is lower by ``edge_margin`` at an NCC of at least
-        ``edge_min_ncc`` (:func:`_sharpen_depth_edges`; empty shifts: off). The rounds'
-        windows (7 and 5 at half resolution) straddle a depth edge over several pixels,
-        and the nearer surface, often the better textured, wins them: silhouettes grew
-        by up to 4 full-resolution pixels.
+        ``edge_min_ncc`` (:func:`_sharpen_depth_edges`; empty shifts: off), and only
+        where its own surface goes on :data:`EDGE_BACKING` pixels the other way (thin
+        structures keep their depth). The rounds' windows (7 and 5 at half resolution)
+        straddle a depth edge over several pixels, and the better textured side wins
+        them: silhouettes grew or shrank by up to 4 full-resolution pixels.
     distinct_factors : factors the final depth is scaled by to measure how distinct its
         cost minimum is (:attr:`MultiViewResult.distinct`, window of the last round, at
         the working resolution); empty: not measured (3 more evaluations of the cost).
