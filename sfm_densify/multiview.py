@@ -882,7 +882,7 @@ def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewPa
     valid = current > 0
     square = np.ones((7, 7), np.uint8)
     highest = cv2.dilate(np.where(valid, current, np.float32(0)), square)
-    lowest = cv2.erode(np.where(valid, current, np.float32(np.inf)), square)
+    lowest = cv2.erode(np.where(valid, current, np.float32(1e30)), square)  # 1e30: no depth (inf overflows x ratio)
     zone = valid & (highest > np.float32(params.edge_ratio) * lowest)
     h, w = current.shape
     best_ncc = np.zeros((h, w), np.float32)
