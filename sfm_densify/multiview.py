@@ -852,7 +852,8 @@ EDGE_BACKING = 3
 EDGE_SAME_SURFACE = 0.1
 
 
-def _sharpen_depth_edges(level: _Level, current: np.ndarray, params: MultiViewParams) -> np.ndarray:
+def _sharpen_depth_edges(level: _Level, current: np.ndarray,
+                         params: MultiViewParams) -> tuple[np.ndarray, np.ndarray]:
     """Depth edges moved to where a small window places them.
 
     A pixel near a depth edge (the depth in the 7 x 7 pixels around it varies by more
