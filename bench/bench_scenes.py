@@ -9,7 +9,9 @@ For each kind (:data:`sfm_densify.demo.example.SCENES`), builds (or reuses) the 
 with a real pycolmap SfM in ``OUT_DIR/<kind>/scene``, saves nothing else from it, and
 densifies that one SfM model with each preset into ``OUT_DIR/<kind>/<preset>`` (resumed
 when already there). Prints per kind and method: mean per-view REL, delta1, coverage,
-precision / recall / F at 1% and 2% of the GT diagonal, recall at 2% by surface part,
+precision / recall / F at 1% and 2% of the GT diagonal, the share of ground-truth depth
+pixels predicted within 2% (the depth maps' own accuracy and coverage, before fusion
+filters them), recall at 2% by surface part,
 and seconds per view of each preset (wall time of the whole run / views). The linear
 interpolation baseline is fused by the pipeline's own fusion stage with the fast
 preset's settings. Everything also goes to ``OUT_DIR/bench_scenes.json``.
@@ -68,7 +70,8 @@ def main(argv=None) -> int:
             work = args.out_dir / kind / "linear_fused"
             wt = float(res.report["fusion"]["params"]["weight_threshold"])
             fused = ev.fused_scores(lin, first_out, work, [wt])[wt]
-            rows["linear"] = dict(rel=d["rel"], delta1=d["delta1"], coverage=d["coverage"], **fused)
+            rows["linear"] = dict(rel=d["rel"], delta1=d["delta1"], coverage=d["coverage"],
+                                  within_2pct=d["within_2pct"], **fused)
             parts["linear"] = recall_by_part(ev.sim3.apply(load_points(work / "fused.ply")), ev.gt)
         rows["sfm points"] = ev.sfm_row()
         for r in rows.values():
@@ -78,6 +81,8 @@ def main(argv=None) -> int:
               f"images, {scene.stats.get('points3D')} points; GT diagonal {hdr['gt_diagonal_m']:.2f} m; "
               f"scene built in {t_scene:.0f} s")
         print(format_table(rows))
+        print("share of GT depth pixels predicted within 2% (mean over views): " + ", ".join(
+            f"{m} {r['within_2pct']:.4f}" for m, r in rows.items() if r.get("within_2pct") is not None))
         print("recall at 2% by part: " + "; ".join(
             f"{m}: " + ", ".join(f"{k} {v:.3f}" for k, v in p.items()) for m, p in parts.items()))
         print("seconds per view (whole run, 2 cores): " + ", ".join(

@@ -27,7 +27,9 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
     -------
     dict with ``rel`` (mean |pred - gt| / gt), ``delta1`` (share with
     max(pred/gt, gt/pred) < 1.25), ``rmse``, ``mae`` (units of the input),
-    ``coverage`` (share of ground-truth pixels that got a prediction) and ``n``.
+    ``coverage`` (share of ground-truth pixels that got a prediction), ``within_2pct``
+    (share of ground-truth pixels whose prediction is within 2% of it: coverage and
+    accuracy in one figure, the share of the surface a depth map gets right) and ``n``.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -38,7 +40,7 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
     n_gt = int(gt_valid.sum())
     if m.sum() == 0:
         return dict(rel=float("nan"), delta1=float("nan"), rmse=float("nan"), mae=float("nan"),
-                    coverage=0.0, n=0)
+                    coverage=0.0, within_2pct=0.0, n=0)
     p, g = pred[m], gt[m]
     err = np.abs(p - g)
     ratio = np.maximum(p / g, g / p)
@@ -48,6 +50,7 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
         rmse=float(np.sqrt(np.mean(err**2))),
         mae=float(np.mean(err)),
         coverage=float(m.sum() / max(n_gt, 1)),
+        within_2pct=float((err <= 0.02 * g).sum() / max(n_gt, 1)),
         n=int(m.sum()),
     )
 

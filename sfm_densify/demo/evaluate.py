@@ -350,8 +350,8 @@ def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3,
     Returns
     -------
     dict with ``per_view`` (name -> :func:`depth_metrics`) and mean ``rel``, ``delta1``,
-    ``coverage`` over the views that have GT (a view without any prediction counts
-    coverage 0 and is left out of REL / delta1).
+    ``coverage`` and ``within_2pct`` over the views that have GT (a view without any
+    prediction counts coverage 0 and is left out of REL / delta1).
     """
     per_view = {}
     for name in scene.image_names():
@@ -370,7 +370,8 @@ def depth_scores(depths: dict[str, np.ndarray], scene, sim3: Sim3,
     d1 = [m["delta1"] for m in vals if m["n"] > 0]
     return dict(per_view=per_view, rel=float(np.mean(rel)) if rel else float("nan"),
                 delta1=float(np.mean(d1)) if d1 else float("nan"),
-                coverage=float(np.mean([m["coverage"] for m in vals])))
+                coverage=float(np.mean([m["coverage"] for m in vals])),
+                within_2pct=float(np.mean([m["within_2pct"] for m in vals])))
 
 
 def load_output_depths(out_dir, names: Iterable[str]) -> dict[str, np.ndarray]:
@@ -422,7 +423,7 @@ class Evaluator:
         """Depth and reconstruction scores of one method (SfM units / SfM frame inputs)."""
         d = depth_scores(depths, self.scene, self.sim3)
         r = reconstruction_scores(self.sim3.apply(points_sfm), self.gt)
-        return dict(rel=d["rel"], delta1=d["delta1"], coverage=d["coverage"], **r,
+        return dict(rel=d["rel"], delta1=d["delta1"], coverage=d["coverage"], within_2pct=d["within_2pct"], **r,
                     per_view=d["per_view"])
 
     def baselines(self):
