@@ -156,8 +156,9 @@ class DepthConfig(_Section):
     prior_sha256: Optional[str] = option(
         None, "Expected sha256 of the prior model file, checked before it is opened.", metavar="HEX")
     planar_extrapolation: float = option(
-        0.03, "Planar prior: how far beyond the triangulation of the view's SfM points the nearest "
-              "point's depth is carried; farther pixels get no depth, unless the multi-view stage "
+        0.03, "Planar prior: how far beyond the triangulation of the view's SfM points the depth is "
+              "extrapolated (along the local plane of the nearest points, or at the nearest point's "
+              "depth where they fit none); farther pixels get no depth, unless the multi-view stage "
               "confirms them (--mv-extrapolation).", unit="fraction of the image diagonal",
         minimum=0.0)
     planar_edge_softness: float = option(

@@ -39,6 +39,13 @@ EDGE_SOFTNESS = DepthConfig.planar_edge_softness
 MAX_EXTRAPOLATION = DepthConfig.planar_extrapolation
 #: Side of the window (pixels at half resolution) of the planar prior's texture level.
 TEXTURE_WINDOW = 15
+#: Beyond the triangulation (:func:`plane_fill`): the SfM points a local inverse-depth
+#: plane is fitted to (a point and its nearest neighbours in the image), the largest
+#: relative misfit of any of them for the plane to be used, and the most the
+#: extrapolated depth may differ from the nearest point's (a factor).
+EXTRAPOLATION_NEIGHBOURS = 8
+EXTRAPOLATION_MAX_MISFIT = 0.03
+EXTRAPOLATION_MAX_FACTOR = 2.0
 
 PriorKind = Literal["depth", "disparity"]
 
@@ -100,14 +107,90 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     values : (H, W) float map; only pixels where ``known`` is True are read.
     known : (H, W) bool, at least one True.
     """
+    seeds = np.flatnonzero(known.ravel())
+    return values.ravel()[seeds][_nearest_known(known)]
+
+
+def _nearest_known(known: np.ndarray) -> np.ndarray:
+    """(H, W) int64: for every pixel, the index of its nearest known pixel among the
+    known pixels in raster order (``np.flatnonzero(known)``), by Euclidean distance."""
     import cv2
 
-    # distance transform with labels: each zero pixel of the input is a seed with its own label
+    # distance transform with labels: each zero pixel of the input is a seed with its own
+    # label, numbered 1.. in raster order of the seed pixels
     _, labels = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
                                                 labelType=cv2.DIST_LABEL_PIXEL)
-    seeds = np.flatnonzero(known.ravel())
-    # labels are numbered 1.. in raster order of the seed pixels
-    return values.ravel()[seeds][labels.ravel() - 1].reshape(values.shape)
+    return labels.astype(np.int64) - 1
+
+
+def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
+               neighbours: int = EXTRAPOLATION_NEIGHBOURS, max_misfit: float = EXTRAPOLATION_MAX_MISFIT,
+               max_factor: float = EXTRAPOLATION_MAX_FACTOR) -> np.ndarray:
+    """Extrapolate a sparse depth map along local planes.
+
+    Each pixel of ``fill`` is continued from its nearest known pixel along that point's
+    local plane: the inverse depth (linear in the image on any plane) fitted by least
+    squares to the point and its ``neighbours`` nearest known pixels. Where the fit
+    misses any of them by more than ``max_misfit`` (relative), or they lie about on one
+    line, the plane is flat (the nearest value, as :func:`nearest_fill`). The result is
+    kept within a factor ``max_factor`` of the nearest value, and at that bound where
+    the plane passes behind the camera. A floor or a wall seen at a slant goes on
+    coming nearer or receding beyond its last SfM point, instead of keeping that
+    point's depth.
+
+    Parameters
+    ----------
+    values : (H, W) depth (camera z, any units); read where ``known``.
+    known : (H, W) bool, the known pixels (at least one).
+    fill : (H, W) bool, the pixels to extrapolate.
+    neighbours : known pixels besides the nearest one that its plane is fitted to.
+    max_misfit : largest relative misfit of the plane at those pixels.
+    max_factor : bound on the ratio of the result to the nearest value (>= 1).
+
+    Returns
+    -------
+    (H, W) float64: the extrapolated depth at ``fill``, ``values`` elsewhere.
+    """
+    from scipy.spatial import cKDTree
+
+    values = np.asarray(values, dtype=np.float64)
+    known, fill = np.asarray(known, dtype=bool), np.asarray(fill, dtype=bool)
+    if values.ndim != 2 or known.shape != values.shape or fill.shape != values.shape:
+        raise ValueError(f"plane_fill: values {values.shape}, known {known.shape} and fill {fill.shape} "
+                         "must be one (H, W) shape")
+    if not known.any():
+        raise ValueError("plane_fill: no known pixel")
+    H, W = values.shape
+    out = values.copy()
+    if not fill.any():
+        return out
+    rows, cols = np.nonzero(known)  # raster order, as the labels below number them
+    uv = np.stack([cols + 0.5, rows + 0.5], axis=1)
+    z = values[rows, cols]
+    inv = 1.0 / z
+    n = len(z)
+    gradient = np.zeros((n, 2))
+    if n > neighbours:
+        _, near = cKDTree(uv).query(uv, neighbours + 1)
+        offset = uv[near] - uv[:, None, :]  # (n, k + 1, 2), pixels
+        A = np.concatenate([offset, np.ones((n, neighbours + 1, 1))], axis=2)
+        normal = np.einsum("nki,nkj->nij", A, A)
+        # a spread of at least 2 px across every direction: points on one line fix no plane
+        centred = offset - offset.mean(axis=1, keepdims=True)
+        spread = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centred, centred) / (neighbours + 1))[:, 0]
+        ok = spread >= 4.0
+        normal[~ok] = np.eye(3)
+        plane = np.linalg.solve(normal, np.einsum("nki,nk->ni", A, inv[near])[..., None])[..., 0]
+        misfit = np.abs(np.einsum("nki,ni->nk", A, plane) - inv[near]) / inv[near]
+        ok &= misfit.max(axis=1) <= max_misfit
+        gradient[ok] = plane[ok, :2]
+    fi, fj = np.nonzero(fill)
+    seed = _nearest_known(known)[fi, fj]
+    e = inv[seed] + gradient[seed, 0] * (fj + 0.5 - uv[seed, 0]) + gradient[seed, 1] * (fi + 0.5 - uv[seed, 1])
+    with np.errstate(divide="ignore"):
+        d = np.where(e > 0, 1.0 / np.where(e > 0, e, 1.0), np.inf)
+    out[fi, fj] = np.clip(d, z[seed] / max_factor, z[seed] * max_factor)
+    return out
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -344,9 +427,10 @@ class PlanarPrior:
     Needs no model file. The sparse depth is interpolated in depth over the Delaunay
     triangulation of the observed pixels, linearly or, with ``edge_softness`` > 0,
     edge-aware (a triangle's vertex behind an image edge hardly counts, see
-    :func:`planar_interpolation`). Pixels outside the triangulation take the nearest
-    observed value, up to ``max_extrapolation`` (a fraction of the image diagonal)
-    beyond it; farther pixels are invalid.
+    :func:`planar_interpolation`). Pixels outside the triangulation continue the local
+    plane of the nearest observed pixel (:func:`plane_fill`; its value where the SfM
+    points around it fix no plane), up to ``max_extrapolation`` (a fraction of the
+    image diagonal) beyond it; farther pixels are invalid.
 
     The result passes through the sparse depth, so an alignment has nothing to correct.
     Interpolating in depth (rather than in log depth or disparity) keeps grazing
@@ -356,7 +440,7 @@ class PlanarPrior:
 
     Parameters
     ----------
-    max_extrapolation : how far beyond the triangulation the nearest value is used,
+    max_extrapolation : how far beyond the triangulation the depth is extrapolated,
         as a fraction of the image diagonal (inf = everywhere).
     edge_softness : image-edge gating of the interpolation (see
         :func:`planar_interpolation`), CIELAB units on the 8-bit scale; 0 = plain linear.
@@ -402,7 +486,7 @@ class PlanarPrior:
         # triangle fill the whole view by the nearest value, all of it valid: 0 there)
         dist = np.zeros((H, W), np.float32)
         if miss.any():
-            dense[miss] = nearest_fill(values, known)[miss]
+            dense[miss] = plane_fill(values, known, miss)[miss]
             if (~miss).any():
                 import cv2
 

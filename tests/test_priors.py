@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sfm_densify.priors import PlanarPrior, PriorOutput, nearest_fill, relative_depth_from_prior
+from sfm_densify.priors import PlanarPrior, PriorOutput, nearest_fill, plane_fill, relative_depth_from_prior
 
 
 def test_planar_prior_is_exact_on_an_affine_depth_and_extrapolates_a_band():
@@ -33,6 +33,63 @@ def test_nearest_fill():
     vals[0, 0], vals[4, 6] = 1.0, 2.0
     f = nearest_fill(vals, known)
     assert f[0, 1] == 1.0 and f[1, 0] == 1.0 and f[4, 5] == 2.0 and f[3, 6] == 2.0
+
+
+def test_beyond_the_triangulation_a_slanted_floor_goes_on_along_its_plane():
+    # a floor seen at a slant (1/z affine in the pixel), SfM points only in the middle
+    H, W = 120, 160
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    gt = 1.0 / (0.05 + 0.004 * v + 0.0005 * u)
+    rng = np.random.default_rng(0)
+    sparse = np.zeros((H, W))
+    r, c = rng.integers(40, 80, 60), rng.integers(50, 110, 60)
+    sparse[r, c] = gt[r, c]
+    out = PlanarPrior(max_extrapolation=0.15).predict(None, sparse)
+    beyond = out.valid & (out.extrapolation > 0)
+    assert beyond.sum() > 2000
+    np.testing.assert_allclose(out.values[beyond], gt[beyond], rtol=0.005)
+    # the nearest value, as before, was off by more than 10% at the band's far side
+    nearest = nearest_fill(sparse, sparse > 0)
+    assert np.max(np.abs(nearest[beyond] / gt[beyond] - 1)) > 0.1
+
+
+def test_plane_fill_keeps_the_nearest_value_where_no_plane_fits():
+    H, W = 60, 80
+    known = np.zeros((H, W), bool)
+    values = np.zeros((H, W))
+    # two surfaces side by side (a depth edge): no plane fits a point's neighbours
+    known[20:40:3, 20:40:3] = True
+    values[20:40:3, 20:40:3] = np.where(np.arange(20, 40, 3)[None, :] < 30, 2.0, 4.0)
+    fill = ~known
+    out = plane_fill(values, known, fill)
+    # beside the edge the fit fails; inside each surface it is flat (to rounding)
+    np.testing.assert_allclose(out[fill], nearest_fill(values, known)[fill], rtol=1e-12)
+    np.testing.assert_array_equal(out[known], values[known])
+    # points on one line fix no plane either
+    line = np.zeros((H, W), bool)
+    line[30, 10:70:4] = True
+    ramp = np.where(line, 1.0 + 0.01 * np.arange(W)[None, :], 0.0)
+    np.testing.assert_allclose(plane_fill(ramp, line, ~line)[~line], nearest_fill(ramp, line)[~line])
+    with pytest.raises(ValueError, match="no known pixel"):
+        plane_fill(values, np.zeros((H, W), bool), fill)
+    with pytest.raises(ValueError, match="one"):
+        plane_fill(values, known[:, :10], fill)
+
+
+def test_plane_fill_is_bounded_where_the_plane_recedes_behind_the_camera():
+    H, W = 40, 200
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    inv = 1.0 - 0.008 * u  # 1/z reaches 0 at u = 125: the plane is seen up to its horizon
+    known = (u < 60) & (np.arange(H)[:, None] % 4 == 0) & (np.arange(W)[None, :] % 4 == 0)
+    values = np.where(known, 1.0 / inv, 0.0)
+    out = plane_fill(values, known, ~known)
+    near = nearest_fill(values, known)
+    ratio = out / near
+    assert np.all(ratio <= 2.0 + 1e-9) and np.all(ratio >= 0.5 - 1e-9)
+    # up to the bound it follows the plane; beyond the horizon it stays at the bound
+    ok = (u > 70) & (u < 100) & (np.abs(1.0 / inv / near) < 1.9)
+    np.testing.assert_allclose(out[ok], 1.0 / inv[ok], rtol=1e-6)
+    np.testing.assert_allclose(ratio[u > 130], 2.0)
 
 
 def test_disparity_prior_fitted_in_disparity_space():
