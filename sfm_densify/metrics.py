@@ -17,7 +17,7 @@ def _both_valid(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
-    """REL, delta1, RMSE, MAE and coverage of a depth map.
+    """REL, delta1, RMSE, MAE, coverage and the share within 2% of a depth map.
 
     Parameters
     ----------

@@ -113,7 +113,9 @@ def nearest_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 def _nearest_known(known: np.ndarray) -> np.ndarray:
     """(H, W) int64: for every pixel, the index of its nearest known pixel among the
-    known pixels in raster order (``np.flatnonzero(known)``), by Euclidean distance."""
+    known pixels in raster order (``np.flatnonzero(known)``), by OpenCV's 5 x 5 chamfer
+    approximation of the Euclidean distance (ties and near-ties may pick another of
+    the nearest)."""
     import cv2
 
     # distance transform with labels: each zero pixel of the input is a seed with its own
@@ -131,8 +133,10 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
     Each pixel of ``fill`` is continued from its nearest known pixel along that point's
     local plane: the inverse depth (linear in the image on any plane) fitted by least
     squares to the point and its ``neighbours`` nearest known pixels. Where the fit
-    misses any of them by more than ``max_misfit`` (relative), or they lie about on one
-    line, the plane is flat (the nearest value, as :func:`nearest_fill`). The result is
+    misses any of them by more than ``max_misfit`` (relative), or their spread across
+    the narrower direction is under 2 px (about on one line), or there are no more than
+    ``neighbours`` known pixels at all, the plane is flat (the nearest value, as
+    :func:`nearest_fill`). The result is
     kept within a factor ``max_factor`` of the nearest value, and at that bound where
     the plane passes behind the camera. A floor or a wall seen at a slant goes on
     coming nearer or receding beyond its last SfM point, instead of keeping that
@@ -143,7 +147,7 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
     values : (H, W) depth (camera z, any units); read where ``known``.
     known : (H, W) bool, the known pixels (at least one).
     fill : (H, W) bool, the pixels to extrapolate.
-    neighbours : known pixels besides the nearest one that its plane is fitted to.
+    neighbours : known pixels besides the nearest one that its plane is fitted to (>= 2).
     max_misfit : largest relative misfit of the plane at those pixels.
     max_factor : bound on the ratio of the result to the nearest value (>= 1).
 
@@ -160,6 +164,11 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
                          "must be one (H, W) shape")
     if not known.any():
         raise ValueError("plane_fill: no known pixel")
+    if not np.all(np.isfinite(values[known]) & (values[known] > 0)):
+        raise ValueError("plane_fill: every known pixel needs a finite depth above 0")
+    if neighbours < 2 or max_misfit < 0 or not max_factor >= 1.0:
+        raise ValueError(f"plane_fill: needs neighbours >= 2 (got {neighbours}), max_misfit >= 0 "
+                         f"(got {max_misfit}) and max_factor >= 1 (got {max_factor})")
     H, W = values.shape
     out = values.copy()
     if not fill.any():

@@ -74,6 +74,17 @@ def test_plane_fill_keeps_the_nearest_value_where_no_plane_fits():
         plane_fill(values, np.zeros((H, W), bool), fill)
     with pytest.raises(ValueError, match="one"):
         plane_fill(values, known[:, :10], fill)
+    with pytest.raises(ValueError, match="finite depth above 0"):
+        plane_fill(np.where(known, 0.0, 1.0), known, fill)
+    with pytest.raises(ValueError, match="neighbours >= 2"):
+        plane_fill(values, known, fill, neighbours=0)
+    with pytest.raises(ValueError, match="max_factor >= 1"):
+        plane_fill(values, known, fill, max_factor=0.5)
+    # no more known pixels than a plane's neighbours: the nearest value, even on a ramp
+    few = np.zeros((H, W), bool)
+    few[10:50:10, 10:70:20] = True  # 4 x 3 = 12 points, 8 neighbours needed besides each
+    ramp = np.where(few, 1.0 + 0.01 * np.arange(W)[None, :], 0.0)
+    np.testing.assert_allclose(plane_fill(ramp, few, ~few, neighbours=12)[~few], nearest_fill(ramp, few)[~few])
 
 
 def test_plane_fill_is_bounded_where_the_plane_recedes_behind_the_camera():

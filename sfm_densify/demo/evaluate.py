@@ -488,7 +488,7 @@ def evaluate_output(scene, out_dir, *, per_view: bool = False) -> dict:
     -------
     dict with the header (Sim3, GT diagonal, thresholds in metres) and ``rows``:
     ``pipeline``, ``linear``, ``sfm_points`` each with ``rel``, ``delta1``,
-    ``coverage``, ``n_points`` and ``"1%"`` / ``"2%"`` precision / recall / fscore.
+    ``coverage``, ``within_2pct`` (the first two), ``n_points`` and ``"1%"`` / ``"2%"`` precision / recall / fscore.
     """
     import tempfile
 
@@ -499,7 +499,8 @@ def evaluate_output(scene, out_dir, *, per_view: bool = False) -> dict:
     lin = depth_scores(lin_depth, scene, ev.sim3)
     with tempfile.TemporaryDirectory(prefix="linear_") as tmp:
         fused = ev.fused_scores(lin_depth, out_dir, Path(tmp) / "linear", [weight_threshold])[weight_threshold]
-    linear = dict(rel=lin["rel"], delta1=lin["delta1"], coverage=lin["coverage"], **fused)
+    linear = dict(rel=lin["rel"], delta1=lin["delta1"], coverage=lin["coverage"], within_2pct=lin["within_2pct"],
+                  **fused)
     rows = dict(pipeline=ev.output_row(out_dir), linear=linear, sfm_points=ev.sfm_row())
     if not per_view:
         for r in rows.values():
