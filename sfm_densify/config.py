@@ -356,7 +356,7 @@ class FusionConfig(_Section):
         0, "Edge of a spatial fusion tile (a multiple of 16). Each tile fuses only the views that reach it, "
            "so memory is bounded by the tile; tiles are cut and welded without seams, and give the same "
            "points and triangles as one grid. A tiled run streams fused.ply and mesh.ply to disk instead of "
-           "holding them (in tile order; --mesh-clean/--mesh-decimate/--mesh-smooth are then skipped). 0: one grid when the scene needs at most 15,000 TSDF blocks of 16^3 voxels (about 730 MB "
+           "holding them (in tile order; --mesh-clean/--mesh-decimate/--mesh-smooth are then skipped). 0: one grid when the scene needs at most 30,000 TSDF blocks of 16^3 voxels (about 1.5 GB "
            "with the hash map's slack), else tiles of 512.", unit="voxels", minimum=0)
     preview: bool = option(
         True, "Write OUT/preview.jpg: a few views as image | depth | confidence, and the fused cloud "

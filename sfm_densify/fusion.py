@@ -979,6 +979,10 @@ BLOCK_SLACK = 1.5
 #: tiles overlap by this many blocks, so that marching cubes at a tile's core border sees
 #: the same voxels as in one grid
 TILE_MARGIN_BLOCKS = 1
+#: the most blocks fused in one grid (32 KiB per block, about 1.5 GB with the hash map's
+#: slack): one grid is faster than tiles where it fits (weak_room, 15,055 blocks: 23.4 s
+#: against 26.0 s in 25 tiles at 15,000, the same points), and memory stays bounded above
+ONE_GRID_MAX_BLOCKS = 30000
 #: tile edge (voxels) when the scene needs more than ``max_blocks`` blocks
 AUTO_TILE_VOXELS = 512
 #: with ``workers=0``, fewer tiles than this are fused in the calling process
@@ -1423,7 +1427,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                rule: FilterRule = FilterRule(), load_score: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                angle_centers: Optional[dict[str, np.ndarray]] = None,
                write_confidence: Optional[Callable[[str, np.ndarray], None]] = None, device: str = "auto",
-               progress: bool = True, tile_voxels: int = 0, max_blocks: int = 15000,
+               progress: bool = True, tile_voxels: int = 0, max_blocks: int = ONE_GRID_MAX_BLOCKS,
                scratch_dir: Optional[Path] = None,
                tile_sink: Optional[TileAssembler] = None, with_faces: bool = True,
                workers: int = 1, client=None) -> FusionOutcome:
@@ -1453,9 +1457,10 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
         blocks (plus a margin of one block), so memory is bounded by the tile; the tile
         meshes are cut at the tile borders and welded, and equal the one-grid mesh.
     max_blocks : the block budget of one grid (32 KiB per block of 16^3 voxels: tsdf and
-        weight; 15,000 blocks and the hash map's slack take about 730 MB). One grid is
+        weight; 30,000 blocks and the hash map's slack take about 1.5 GB). One grid is
         faster than tiles where it fits: no tile margins and no worker processes to start
-        (the 24-view street: 9.7 s against 11.9 in 12 tiles).
+        (the 24-view street: 9.7 s against 11.9 in 12 tiles; weak_room: 23.4 s against
+        26.0 in 25 tiles).
     scratch_dir : folder for the checked depth maps between the passes (None: memory).
     tile_sink : with tiles, a :class:`TileAssembler` that receives each tile's part
         (streamed to files by the caller) instead of building the mesh and cloud in
