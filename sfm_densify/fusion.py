@@ -981,7 +981,7 @@ BLOCK_SLACK = 1.5
 TILE_MARGIN_BLOCKS = 1
 #: the most blocks fused in one grid (32 KiB per block, about 1.5 GB with the hash map's
 #: slack): one grid is faster than tiles where it fits (weak_room, 15,055 blocks: 23.4 s
-#: against 26.0 s in 25 tiles at 15,000, the same points), and memory stays bounded above
+#: against 26.0 s in 25 tiles at 15,000, the same points); above it, tiles bound the memory
 ONE_GRID_MAX_BLOCKS = 30000
 #: tile edge (voxels) when the scene needs more than ``max_blocks`` blocks
 AUTO_TILE_VOXELS = 512

@@ -169,7 +169,6 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
     if neighbours < 2 or max_misfit < 0 or not max_factor >= 1.0:
         raise ValueError(f"plane_fill: needs neighbours >= 2 (got {neighbours}), max_misfit >= 0 "
                          f"(got {max_misfit}) and max_factor >= 1 (got {max_factor})")
-    H, W = values.shape
     out = values.copy()
     if not fill.any():
         return out
@@ -178,11 +177,16 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
     z = values[rows, cols]
     inv = 1.0 / z
     n = len(z)
+    fi, fj = np.nonzero(fill)
+    seed = _nearest_known(known)[fi, fj]
     gradient = np.zeros((n, 2))
     if n > neighbours:
-        _, near = cKDTree(uv).query(uv, neighbours + 1)
-        offset = uv[near] - uv[:, None, :]  # (n, k + 1, 2), pixels
-        A = np.concatenate([offset, np.ones((n, neighbours + 1, 1))], axis=2)
+        # planes only for the points some pixel continues from (those near the border)
+        used = np.unique(seed)
+        m = len(used)
+        _, near = cKDTree(uv).query(uv[used], neighbours + 1)
+        offset = uv[near] - uv[used][:, None, :]  # (m, k + 1, 2), pixels
+        A = np.concatenate([offset, np.ones((m, neighbours + 1, 1))], axis=2)
         normal = np.einsum("nki,nkj->nij", A, A)
         # a spread of at least 2 px across every direction: points on one line fix no plane
         centred = offset - offset.mean(axis=1, keepdims=True)
@@ -192,9 +196,7 @@ def plane_fill(values: np.ndarray, known: np.ndarray, fill: np.ndarray,
         plane = np.linalg.solve(normal, np.einsum("nki,nk->ni", A, inv[near])[..., None])[..., 0]
         misfit = np.abs(np.einsum("nki,ni->nk", A, plane) - inv[near]) / inv[near]
         ok &= misfit.max(axis=1) <= max_misfit
-        gradient[ok] = plane[ok, :2]
-    fi, fj = np.nonzero(fill)
-    seed = _nearest_known(known)[fi, fj]
+        gradient[used[ok]] = plane[ok, :2]
     e = inv[seed] + gradient[seed, 0] * (fj + 0.5 - uv[seed, 0]) + gradient[seed, 1] * (fi + 0.5 - uv[seed, 1])
     with np.errstate(divide="ignore"):
         d = np.where(e > 0, 1.0 / np.where(e > 0, e, 1.0), np.inf)

@@ -488,7 +488,8 @@ def evaluate_output(scene, out_dir, *, per_view: bool = False) -> dict:
     -------
     dict with the header (Sim3, GT diagonal, thresholds in metres) and ``rows``:
     ``pipeline``, ``linear``, ``sfm_points`` each with ``rel``, ``delta1``,
-    ``coverage``, ``within_2pct`` (the first two), ``n_points`` and ``"1%"`` / ``"2%"`` precision / recall / fscore.
+    ``coverage``, ``within_2pct`` (the first two), ``n_points`` and ``"1%"`` / ``"2%"``
+    precision / recall / fscore.
     """
     import tempfile
 
