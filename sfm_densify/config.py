@@ -189,6 +189,13 @@ class DepthConfig(_Section):
              "(REL and delta1 in the report).", unit="fraction 0-1", minimum=0.0, maximum=1.0,
         max_exclusive=True)
     holdout_seed: int = option(0, "Seed of the holdout split.", minimum=0)
+    behind_surface_ratio: float = option(
+        1.5, "Drop an SfM point seen by 2 images only that lies more than this factor farther than every "
+             "one of the 8 nearest points of 3+ images around it (within 10% of the image diagonal, on at "
+             "least 3 of 4 sides): the view would see it through their surface, so it is a window's "
+             "reflection or a match on repeated structure. Nearer points are kept (poles in front of "
+             "walls). 0 = keep every point.", unit="depth factor", minimum=1.0, min_exclusive=True,
+        special=(0.0,))
     min_points: int = option(
         3, "Views with fewer SfM points than this are skipped and reported.", unit="points", minimum=1)
     max_image_size: int = option(

@@ -55,7 +55,7 @@ from .report import DONE, SKIPPED, HeldoutScore, ViewRecord, depth_totals, recor
 from .scene import (TrackTable, View, covisibility, find_model_dir, iter_views, load_view_image, load_view_mask, mask_path,
                     read_reconstruction,
                     scene_depth_statistics, view_from_record)
-from .sparse import SparseDepth, heldout_point_ids, observations, sparse_depth_from_observations
+from .sparse import SparseDepth, behind_surface, heldout_point_ids, observations, sparse_depth_from_observations
 from .sky import SkyParams, sky_mask, world_up
 from .workspace import (CAMERAS_FILE, REPORT_FILE, RUN_FILE, SCENE_STATS_FILE, VIEWS_FILE, Workspace,
                         check_image_names)
@@ -694,7 +694,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         timings["write"] = timings.pop("encode", 0.0) + time.perf_counter() - t0
         finish(ViewRecord(
             name=name, status=DONE, image_id=view.image_id, width=view.width, height=view.height,
-            sparse_points=out.sparse_points, collisions=out.collisions, coverage=float((out.depth > 0).mean()),
+            sparse_points=out.sparse_points, collisions=out.collisions, behind_surface=out.behind_surface,
+            coverage=float((out.depth > 0).mean()),
             timings_s=timings, heldout=_heldout_score(rec, view, out.depth, held, scale) if held else None,
             fingerprint=job.fingerprint, multiview=out.mv_info, sky=out.sky))
         usable.append(view)
@@ -747,6 +748,7 @@ class _ViewOutcome:
     reason: Optional[str] = None
     sparse_points: Optional[int] = None
     collisions: Optional[int] = None
+    behind_surface: Optional[int] = None
     depth: Optional[np.ndarray] = None
     depth_png: Optional[bytes] = None
     score_png: Optional[bytes] = None
@@ -778,6 +780,13 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     obs = _observations_in_mask(job.obs, mask) if mask is not None else job.obs
+    n_behind = 0
+    if dcfg.behind_surface_ratio > 0:
+        behind = behind_surface(obs[0], obs[1], obs[3], float(np.hypot(view.width, view.height)),
+                                ratio=dcfg.behind_surface_ratio)
+        n_behind = int(behind.sum())
+        if n_behind:
+            obs = tuple(a[~behind] for a in obs)
     sparse = sparse_depth_from_observations(obs, view.height, view.width)
     t_sparse = time.perf_counter() - t0 + job.t_obs
     if sparse.count < dcfg.min_points:
@@ -817,7 +826,8 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     t0 = time.perf_counter()
     depth_png = export.encode_depth_png(depth, ctx.depth_unit)
     timings["encode"] = time.perf_counter() - t0
-    return _ViewOutcome(status=DONE, sparse_points=sparse.count, collisions=sparse.n_collisions, depth=depth,
+    return _ViewOutcome(status=DONE, sparse_points=sparse.count, collisions=sparse.n_collisions,
+                        behind_surface=n_behind, depth=depth,
                         depth_png=depth_png, score_png=score_png, mv_info=mv_info, sky=sky_share, timings=timings)
 
 

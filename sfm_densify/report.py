@@ -54,6 +54,8 @@ class ViewRecord:
     width, height : undistorted view size, pixels.
     sparse_points : SfM points used as sparse depth (after the holdout).
     collisions : observations dropped because a nearer one fell in the same pixel.
+    behind_surface : 2-image SfM points dropped as lying behind the surface of the points
+        around them (``behind_surface_ratio``).
     coverage : share of pixels with depth.
     timings_s : seconds per step (load, sparse, prior, align, refine, write).
     heldout : :class:`HeldoutScore` when tracks were withheld.
@@ -76,6 +78,7 @@ class ViewRecord:
     height: Optional[int] = None
     sparse_points: Optional[int] = None
     collisions: Optional[int] = None
+    behind_surface: Optional[int] = None
     coverage: Optional[float] = None
     timings_s: dict = field(default_factory=dict)
     heldout: Optional[HeldoutScore] = None
@@ -103,7 +106,7 @@ class ViewRecord:
         for k in ("timings_s", "fingerprint", "multiview"):
             if kw.get(k) is not None and not isinstance(kw[k], dict):
                 raise TypeError(f"field {k!r} must be an object")
-        for k in ("width", "height", "sparse_points", "collisions", "image_id"):
+        for k in ("width", "height", "sparse_points", "collisions", "behind_surface", "image_id"):
             if kw.get(k) is not None and (not isinstance(kw[k], int) or isinstance(kw[k], bool)):
                 raise TypeError(f"field {k!r} must be an integer")
         if kw.get("heldout") is not None:

@@ -10,6 +10,10 @@ z of the triangulated point, in SfM units.
 Collisions: when several observations fall in one pixel, the nearest (smallest z)
 is kept, since it is the surface the pixel sees; the others are counted.
 
+Points seen through a surface: a point of 2 images far behind the surface of the
+better-seen points around it (a reflection, a match on repeated structure) is dropped
+by the pipeline (:func:`behind_surface`, ``behind_surface_ratio``).
+
 Weights: ``w = min(track_length, 8) / 8 / (1 + (reprojection_error / 1 px)^2)``,
 so long, consistent tracks count more. Weights lie in (0, 1].
 """
@@ -126,6 +130,64 @@ def observations(
     uv = np.stack([K[0, 0] * nrm[:, 0] + K[0, 2], K[1, 1] * nrm[:, 1] + K[1, 2]], axis=1)
     ok = np.isfinite(z) & (z > 0) & np.all(np.isfinite(uv), axis=1)
     return uv[ok], z[ok], ids[ok], tl[ok], err[ok]
+
+
+def behind_surface(
+    uv: np.ndarray, z: np.ndarray, track_length: np.ndarray, image_diagonal: float, *,
+    ratio: float = 1.5, neighbours: int = 8, radius: float = 0.1, min_sides: int = 3,
+) -> np.ndarray:
+    """Which 2-image SfM points lie far behind the surface that better-seen points around
+    them describe.
+
+    A point seen by 2 images only is unconfirmed: a match on repeated structure (windows,
+    dormers, cobbles) or a window's reflection still triangulates, with a small
+    reprojection error, somewhere along the two rays. Where such a point lies more than
+    ``ratio`` times farther than every one of its ``neighbours`` nearest points of 3+
+    images (in the image, within ``radius`` of the diagonal), and those surround it on at
+    least ``min_sides`` of the 4 quadrants, the view would have to see through that surface
+    to see it. Nearer points are kept: a thin pole in front of a wall looks the same.
+
+    Parameters
+    ----------
+    uv : (N, 2) pixel coordinates of the view's observations.
+    z : (N,) their camera depths (any unit).
+    track_length : (N,) images that observe each point.
+    image_diagonal : the view's diagonal, pixels.
+    ratio : depth factor over the farthest neighbour (> 1).
+    neighbours : 3+-image points compared (at least 4 of them must lie within the radius).
+    radius : search radius, a fraction of ``image_diagonal``.
+    min_sides : quadrants around the point (1-4) that those must occupy.
+
+    Returns
+    -------
+    (N,) bool, True for the points to drop.
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    track_length = np.asarray(track_length).reshape(-1)
+    if not (len(uv) == len(z) == len(track_length)):
+        raise ValueError(f"uv, z and track_length must have one row per point, got {len(uv)}, {len(z)}, "
+                         f"{len(track_length)}")
+    if not ratio > 1.0 or neighbours < 4 or not 1 <= min_sides <= 4 or not radius > 0:
+        raise ValueError(f"need ratio > 1, neighbours >= 4, 1 <= min_sides <= 4 and radius > 0, got "
+                         f"{ratio}, {neighbours}, {min_sides}, {radius}")
+    out = np.zeros(len(z), dtype=bool)
+    cand = np.nonzero(track_length == 2)[0]
+    good = np.nonzero(track_length >= 3)[0]
+    if len(cand) == 0 or len(good) < 4:
+        return out
+    from scipy.spatial import cKDTree
+
+    k = min(neighbours, len(good))
+    dist, idx = cKDTree(uv[good]).query(uv[cand], k=k, distance_upper_bound=radius * image_diagonal)
+    found = np.isfinite(dist)
+    idx = np.where(found, idx, 0)
+    z_far = np.where(found, z[good][idx], -np.inf).max(axis=1)
+    off = uv[good][idx] - uv[cand][:, None, :]
+    quadrant = (off[..., 0] > 0).astype(np.int64) + 2 * (off[..., 1] > 0)
+    sides = sum(np.any(found & (quadrant == q), axis=1).astype(np.int64) for q in range(4))
+    out[cand] = (found.sum(axis=1) >= 4) & (sides >= min_sides) & (z[cand] > ratio * z_far)
+    return out
 
 
 def rasterize_sparse(

@@ -71,12 +71,14 @@ def _render_plane(cam: pycolmap.Camera, T: np.ndarray, width: int, height: int, 
 
 def plane_project(root: Path, *, model: str = "SIMPLE_RADIAL", n_views: int = 4, n_points: int = 400,
                   width: int = 96, height: int = 72, plane_z: float = 5.0, seed: int = 0,
-                  text: bool = False) -> PlaneProject:
+                  text: bool = False, extra_points: tuple = ()) -> PlaneProject:
     """Write a COLMAP project of a textured plane; observations are exact projections.
 
     The camera model is ``model`` (distorted unless a pinhole model), shared by all views.
     The images show the plane's texture (:func:`plane_texture`) through that camera, so
     they agree with each other as real photographs of the plane would.
+    ``extra_points``: ``(xyz, view indices)`` pairs, world points off the plane observed
+    (exactly) by those views only, as a mismatch or a reflection would be.
     """
     rng = np.random.default_rng(seed)
     root = Path(root)
@@ -101,12 +103,16 @@ def plane_project(root: Path, *, model: str = "SIMPLE_RADIAL", n_views: int = 4,
     # points on the plane, spread over the region the cameras see
     X = np.stack([rng.uniform(-2.3, 2.3, n_points), rng.uniform(-1.7, 1.7, n_points),
                   np.full(n_points, plane_z)], 1)
-    pids = [rec.add_point3D(X[j], pycolmap.Track()) for j in range(n_points)]
+    seen_by = [None] * n_points + [set(v) for _, v in extra_points]
+    if extra_points:
+        X = np.concatenate([X, np.array([x for x, _ in extra_points], dtype=np.float64)])
+    pids = [rec.add_point3D(X[j], pycolmap.Track()) for j in range(len(X))]
     names = []
     for i, T in enumerate(poses):
         Xc = X @ T[:, :3].T + T[:, 3]
         xy = cam.img_from_cam(Xc)
         inside = np.all(np.isfinite(xy), 1) & (xy[:, 0] > 0) & (xy[:, 0] < width) & (xy[:, 1] > 0) & (xy[:, 1] < height)
+        inside &= np.array([s is None or i in s for s in seen_by])
         name = f"view_{i:02d}.png"
         names.append(name)
         im = pycolmap.Image(name=name, camera_id=1, image_id=i + 1,

@@ -322,3 +322,28 @@ def test_the_prior_reaches_past_the_sfm_points_only_where_the_photos_confirm_it(
         beyond_px += int((beyond & (dist <= 0.15 * np.hypot(view.height, view.width)))[:plain.start].sum())
     assert beyond_px > 0.2 * len(p.names) * 240 * 180  # the points leave much of each view bare
     assert gained > 0.8 * beyond_px
+
+
+@pytest.mark.parametrize("preset", ["fast", "default"])
+def test_a_point_seen_through_the_surface_does_not_bend_the_depth(tmp_path, preset):
+    """A 2-image point 3x farther than the textured plane around it (a reflection, a
+    mismatch) is dropped: the depth where view 0 sees it stays the plane's."""
+    c0, on_plane = np.array([-0.6, 0.0, 0.0]), np.array([-0.4, 0.1, 5.0])
+    far = c0 + 3.0 * (on_plane - c0)  # on view 0's ray through on_plane, 3x its depth
+    plane = plane_project(tmp_path / "scene", model="PINHOLE", extra_points=((far, (0, 1)),))
+    view, gt = _gt(plane, "view_00.png")
+    T = view.cam_from_world
+    xc = T[:, :3] @ on_plane + T[:, 3]
+    col, row = (view.K @ (xc / xc[2]))[:2].astype(int)
+    errors = {}
+    for ratio in (1.5, 0.0):
+        out = tmp_path / f"out_{ratio}"
+        sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, preset=preset, progress=False, mesh=False,
+                            behind_surface_ratio=ratio)
+        depth = np.load(out / "depth" / "view_00.png.npy")
+        errors[ratio] = abs(depth[row, col] / gt[row, col] - 1)
+        dropped = {n: r.behind_surface for n, r in read_view_records(out / "views.jsonl").items()}
+        assert dropped == ({"view_00.png": 1, "view_01.png": 1, "view_02.png": 0, "view_03.png": 0} if ratio
+                           else {n: 0 for n in plane.names})
+    assert errors[1.5] < 0.02
+    assert errors[0.0] > 0.2  # the point would have pulled it away

@@ -7,7 +7,7 @@ import pytest
 from scenes import plane_depth, plane_project
 from sfm_densify.scene import (SceneError, find_model_dir, iter_views, load_view_image, read_reconstruction,
                                undistortion_maps)
-from sfm_densify.sparse import heldout_point_ids, rasterize_sparse, sparse_depth_for_view
+from sfm_densify.sparse import behind_surface, heldout_point_ids, rasterize_sparse, sparse_depth_for_view
 
 
 @pytest.mark.parametrize("model", ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"])
@@ -110,3 +110,41 @@ def test_heldout_points_leave_the_input(tmp_path):
     held = heldout_point_ids(rec.points3D.keys(), 0.3, seed=0)
     sp = sparse_depth_for_view(rec, view, exclude=held)
     assert sp.count > 0 and not (set(sp.point3D_ids.tolist()) & held)
+
+
+def _surface_grid(depth=1.0):
+    """3-image points on a 9x9 grid of 20 px pitch (pixels 20-180) at one depth."""
+    u, v = np.meshgrid(np.arange(20.0, 181.0, 20.0), np.arange(20.0, 181.0, 20.0))
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    return uv, np.full(len(uv), depth), np.full(len(uv), 3)
+
+
+def test_behind_surface_drops_a_two_image_point_seen_through_a_surface():
+    uv, z, tl = _surface_grid()
+    probe = np.array([[101.0, 99.0], [101.0, 139.0], [61.0, 59.0], [141.0, 101.0], [121.0, 121.0], [300.0, 100.0],
+                      [191.0, 100.0]])
+    # far behind (x3), slightly behind (x1.3), in front (a pole), far but seen by 3 images,
+    # exactly at the factor, outside the surface, at its edge (neighbours on one side)
+    zp = np.array([3.0, 1.3, 0.3, 3.0, 1.5, 3.0, 3.0])
+    tp = np.array([2, 2, 2, 3, 2, 2, 2])
+    out = behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0)
+    assert not out[: len(z)].any()
+    assert out[len(z):].tolist() == [True, False, False, False, False, False, False]
+    # a stricter factor keeps it; a looser one drops the x1.3 point too
+    assert not behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0,
+                              ratio=3.5)[len(z)]
+    assert behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0,
+                          ratio=1.2)[len(z) + 1]
+
+
+def test_behind_surface_needs_enough_surrounding_points_and_valid_settings():
+    uv, z, tl = _surface_grid()
+    # the radius (10% of a 100 px diagonal = 10 px) holds no grid point: nothing dropped
+    probe_uv, probe_z = np.vstack([uv, [[101.0, 99.0]]]), np.concatenate([z, [3.0]])
+    assert not behind_surface(probe_uv, probe_z, np.concatenate([tl, [2]]), 100.0).any()
+    # fewer than 4 better-seen points in the view
+    assert not behind_surface(uv[:3], z[:3] * [1, 1, 5], np.array([3, 3, 2]), 1000.0).any()
+    with pytest.raises(ValueError, match="ratio > 1"):
+        behind_surface(uv, z, tl, 1000.0, ratio=1.0)
+    with pytest.raises(ValueError, match="one row per point"):
+        behind_surface(uv, z[:-1], tl, 1000.0)
