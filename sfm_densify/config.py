@@ -190,9 +190,9 @@ class DepthConfig(_Section):
         max_exclusive=True)
     holdout_seed: int = option(0, "Seed of the holdout split.", minimum=0)
     behind_surface_ratio: float = option(
-        1.5, "Drop an SfM point seen by 2 images only that lies more than this factor farther than every "
-             "one of the 8 nearest points of 3+ images around it (within 10% of the image diagonal, on at "
-             "least 3 of 4 sides): the view would see it through their surface, so it is a window's "
+        2.0, "Drop an SfM point seen by 2 images only that lies more than this factor farther than every "
+             "one of the 8 nearest points of 3+ images around it (within 10% of the image diagonal, at "
+             "least 4 of them): the view would see it through their surface, so it is a window's "
              "reflection or a match on repeated structure. Nearer points are kept (poles in front of "
              "walls). 0 = keep every point.", unit="depth factor", minimum=1.0, min_exclusive=True,
         special=(0.0,))

@@ -134,7 +134,7 @@ def observations(
 
 def behind_surface(
     uv: np.ndarray, z: np.ndarray, track_length: np.ndarray, image_diagonal: float, *,
-    ratio: float = 1.5, neighbours: int = 8, radius: float = 0.1, min_sides: int = 3,
+    ratio: float = 2.0, neighbours: int = 8, radius: float = 0.1,
 ) -> np.ndarray:
     """Which 2-image SfM points lie far behind the surface that better-seen points around
     them describe.
@@ -143,9 +143,10 @@ def behind_surface(
     dormers, cobbles) or a window's reflection still triangulates, with a small
     reprojection error, somewhere along the two rays. Where such a point lies more than
     ``ratio`` times farther than every one of its ``neighbours`` nearest points of 3+
-    images (in the image, within ``radius`` of the diagonal), and those surround it on at
-    least ``min_sides`` of the 4 quadrants, the view would have to see through that surface
-    to see it. Nearer points are kept: a thin pole in front of a wall looks the same.
+    images (in the image, within ``radius`` of the diagonal; at least 4 of them), the view
+    would see it through their surface. Nearer points are kept: a thin pole in front of a
+    wall looks the same. A far point with one far, better-seen point near it is kept too
+    (a background seen past an edge has its own 3+-image points).
 
     Parameters
     ----------
@@ -156,7 +157,6 @@ def behind_surface(
     ratio : depth factor over the farthest neighbour (> 1).
     neighbours : 3+-image points compared (at least 4 of them must lie within the radius).
     radius : search radius, a fraction of ``image_diagonal``.
-    min_sides : quadrants around the point (1-4) that those must occupy.
 
     Returns
     -------
@@ -168,9 +168,8 @@ def behind_surface(
     if not (len(uv) == len(z) == len(track_length)):
         raise ValueError(f"uv, z and track_length must have one row per point, got {len(uv)}, {len(z)}, "
                          f"{len(track_length)}")
-    if not ratio > 1.0 or neighbours < 4 or not 1 <= min_sides <= 4 or not radius > 0:
-        raise ValueError(f"need ratio > 1, neighbours >= 4, 1 <= min_sides <= 4 and radius > 0, got "
-                         f"{ratio}, {neighbours}, {min_sides}, {radius}")
+    if not ratio > 1.0 or neighbours < 4 or not radius > 0:
+        raise ValueError(f"need ratio > 1, neighbours >= 4 and radius > 0, got {ratio}, {neighbours}, {radius}")
     out = np.zeros(len(z), dtype=bool)
     cand = np.nonzero(track_length == 2)[0]
     good = np.nonzero(track_length >= 3)[0]
@@ -178,15 +177,11 @@ def behind_surface(
         return out
     from scipy.spatial import cKDTree
 
-    k = min(neighbours, len(good))
-    dist, idx = cKDTree(uv[good]).query(uv[cand], k=k, distance_upper_bound=radius * image_diagonal)
+    dist, idx = cKDTree(uv[good]).query(uv[cand], k=min(neighbours, len(good)),
+                                        distance_upper_bound=radius * image_diagonal)
     found = np.isfinite(dist)
-    idx = np.where(found, idx, 0)
-    z_far = np.where(found, z[good][idx], -np.inf).max(axis=1)
-    off = uv[good][idx] - uv[cand][:, None, :]
-    quadrant = (off[..., 0] > 0).astype(np.int64) + 2 * (off[..., 1] > 0)
-    sides = sum(np.any(found & (quadrant == q), axis=1).astype(np.int64) for q in range(4))
-    out[cand] = (found.sum(axis=1) >= 4) & (sides >= min_sides) & (z[cand] > ratio * z_far)
+    z_far = np.where(found, z[good][np.where(found, idx, 0)], -np.inf).max(axis=1)
+    out[cand] = (found.sum(axis=1) >= 4) & (z[cand] > ratio * z_far)
     return out
 
 

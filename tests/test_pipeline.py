@@ -336,7 +336,7 @@ def test_a_point_seen_through_the_surface_does_not_bend_the_depth(tmp_path, pres
     xc = T[:, :3] @ on_plane + T[:, 3]
     col, row = (view.K @ (xc / xc[2]))[:2].astype(int)
     errors = {}
-    for ratio in (1.5, 0.0):
+    for ratio in (2.0, 0.0):
         out = tmp_path / f"out_{ratio}"
         sfm_densify.densify(plane.sparse_dir, plane.image_dir, out, preset=preset, progress=False, mesh=False,
                             behind_surface_ratio=ratio)
@@ -345,5 +345,5 @@ def test_a_point_seen_through_the_surface_does_not_bend_the_depth(tmp_path, pres
         dropped = {n: r.behind_surface for n, r in read_view_records(out / "views.jsonl").items()}
         assert dropped == ({"view_00.png": 1, "view_01.png": 1, "view_02.png": 0, "view_03.png": 0} if ratio
                            else {n: 0 for n in plane.names})
-    assert errors[1.5] < 0.02
+    assert errors[2.0] < 0.02
     assert errors[0.0] > 0.2  # the point would have pulled it away

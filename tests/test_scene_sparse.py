@@ -123,18 +123,26 @@ def test_behind_surface_drops_a_two_image_point_seen_through_a_surface():
     uv, z, tl = _surface_grid()
     probe = np.array([[101.0, 99.0], [101.0, 139.0], [61.0, 59.0], [141.0, 101.0], [121.0, 121.0], [300.0, 100.0],
                       [191.0, 100.0]])
-    # far behind (x3), slightly behind (x1.3), in front (a pole), far but seen by 3 images,
-    # exactly at the factor, outside the surface, at its edge (neighbours on one side)
-    zp = np.array([3.0, 1.3, 0.3, 3.0, 1.5, 3.0, 3.0])
+    # far behind (x3), slightly behind (x1.5), in front (a pole), far but seen by 3 images,
+    # exactly at the factor, outside the surface, at its edge (neighbours on one side only)
+    zp = np.array([3.0, 1.5, 0.3, 3.0, 2.0, 3.0, 3.0])
     tp = np.array([2, 2, 2, 3, 2, 2, 2])
-    out = behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0)
+    args = np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0
+    out = behind_surface(*args)
     assert not out[: len(z)].any()
-    assert out[len(z):].tolist() == [True, False, False, False, False, False, False]
-    # a stricter factor keeps it; a looser one drops the x1.3 point too
-    assert not behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0,
-                              ratio=3.5)[len(z)]
-    assert behind_surface(np.vstack([uv, probe]), np.concatenate([z, zp]), np.concatenate([tl, tp]), 1000.0,
-                          ratio=1.2)[len(z) + 1]
+    assert out[len(z):].tolist() == [True, False, False, False, False, False, True]
+    # a stricter factor keeps it; a looser one drops the x1.5 point too
+    assert not behind_surface(*args, ratio=3.5)[len(z)]
+    assert behind_surface(*args, ratio=1.3)[len(z) + 1]
+
+
+def test_behind_surface_keeps_a_far_point_next_to_a_far_better_seen_one():
+    """A background seen past an edge has 3+-image points of its own: one is enough."""
+    uv, z, tl = _surface_grid()
+    uv = np.vstack([uv, [[101.0, 99.0], [104.0, 96.0]]])
+    z = np.concatenate([z, [3.0, 2.9]])
+    assert not behind_surface(uv, z, np.concatenate([tl, [2, 3]]), 1000.0).any()
+    assert behind_surface(uv, z, np.concatenate([tl, [2, 2]]), 1000.0)[-2:].all()
 
 
 def test_behind_surface_needs_enough_surrounding_points_and_valid_settings():
