@@ -7,7 +7,10 @@ Usage::
 
 * ``../shared/data/photos/{lund,kermit}``: densified from their ``sparse/0`` with 10% of
   the SfM tracks withheld (holdout seeds as given); REL and delta1 at every image that
-  observed a withheld track; seconds per view of the whole run.
+  observed a withheld track; seconds per view of the whole run. Also per track length,
+  and (a diagnostic; the plain score stays the measure) without the withheld
+  observations that lie more than 2x behind the surface of the SfM points around them
+  (reflections, mismatches: a depth map holds the visible surface).
 * ``../shared/data/rgbd/redwood_open3d``: 5 RGB-D frames with poses (``trajectory.log``,
   camera-to-world) and PrimeSense intrinsics. A COLMAP model is built from the given
   poses: up to 300 SIFT keypoints per frame with the sensor depth become 3D points,
@@ -59,11 +62,12 @@ def photos(name: str, out: Path, presets: list[str], seeds: list[int]) -> dict:
                                                                         float(r.report.get("scale", 1.0))))
     print(f"\n== {name}: 10% of tracks withheld")
     print(f"{'preset':10s} {'seed':>4s} {'REL':>8s} {'delta1':>8s} {'obs':>6s} {'s/view':>7s} {'points':>8s}   "
-          + "   ".join(f"REL / obs, tracks {k}" for k in TRACK_BINS))
+          + "   ".join(f"REL / obs, tracks {k}" for k in TRACK_BINS) + "   REL / delta1 / obs, not behind")
     for (preset, seed), m in res.items():
         print(f"{preset:10s} {seed:4d} {m['rel']:8.4f} {m['delta1']:8.4f} {m['n']:6d} {m['s_per_view']:7.2f} "
               f"{m['fused_points']:8d}   " + "   ".join(
-                  f"{m['by_track'][k]['rel']:.4f} / {m['by_track'][k]['n']:4d}" for k in TRACK_BINS))
+                  f"{m['by_track'][k]['rel']:.4f} / {m['by_track'][k]['n']:4d}" for k in TRACK_BINS)
+              + "   {rel:.4f} / {delta1:.4f} / {n:4d}".format(**m["by_track"]["not behind"]))
     return {f"{p}_s{s}": m for (p, s), m in res.items()}
 
 
@@ -76,19 +80,24 @@ def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: fl
     """REL and delta1 of an output's depth maps at the withheld observations, per track length.
 
     The pipeline's own ``heldout`` score (10% of tracks, ``seed``; one observation
-    weighted as another), over the withheld tracks of each :data:`TRACK_BINS` length.
+    weighted as another), over the withheld tracks of each :data:`TRACK_BINS` length, and
+    (key ``"not behind"``) over the withheld observations that are not themselves behind
+    the surface of the SfM points around them (:func:`sfm_densify.sparse.behind_surface`
+    over all the view's points): a depth map holds the visible surface, and such a
+    reference (a reflection, a mismatch) lies beyond it. A diagnostic beside the plain
+    score, which stays the measure.
     """
     from sfm_densify.pipeline import _heldout_score
     from sfm_densify.report import DONE, ViewRecord, heldout_totals
     from sfm_densify.scene import iter_views, read_reconstruction
-    from sfm_densify.sparse import heldout_point_ids
+    from sfm_densify.sparse import behind_surface, heldout_point_ids, observations
     from sfm_densify.workspace import Workspace
 
     rec = read_reconstruction(model_dir)
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
     bins = {key: {p for p in held if lo <= rec.points3D[p].track.length() <= hi}
             for key, (lo, hi) in TRACK_BINS.items()}
-    records = {key: [] for key in bins}
+    records = {key: [] for key in (*bins, "not behind")}
     ws = Workspace(out_dir)
     for view, _, _ in iter_views(rec):
         npy = ws.depth_paths(view.name)[0] if view is not None else None
@@ -98,6 +107,10 @@ def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: fl
         for key, ids in bins.items():
             records[key].append(ViewRecord(name=view.name, status=DONE,
                                            heldout=_heldout_score(rec, view, depth, ids, scale)))
+        uv, z, pid, tl, _ = observations(rec, view)
+        behind = {int(p) for p in pid[behind_surface(uv, z, tl, float(np.hypot(view.width, view.height)))]}
+        records["not behind"].append(ViewRecord(name=view.name, status=DONE,
+                                                heldout=_heldout_score(rec, view, depth, held - behind, scale)))
     out = {}
     for key, recs in records.items():
         t = heldout_totals(recs) or {}
