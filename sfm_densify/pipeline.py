@@ -684,7 +684,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
             out = _ViewOutcome(status=SKIPPED, reason=f"computing it failed twice: {out.reason}")
         if out.status == SKIPPED:
             finish(ViewRecord(name=name, status=SKIPPED, reason=out.reason, image_id=view.image_id,
-                              sparse_points=out.sparse_points, fingerprint=job.fingerprint))
+                              sparse_points=out.sparse_points, behind_surface=out.behind_surface,
+                              fingerprint=job.fingerprint))
             continue
         timings = out.timings
         if out.score_png is not None:
@@ -790,8 +791,10 @@ def _compute_view(ctx: _DepthContext, job: _ViewJob) -> _ViewOutcome:
     sparse = sparse_depth_from_observations(obs, view.height, view.width)
     t_sparse = time.perf_counter() - t0 + job.t_obs
     if sparse.count < dcfg.min_points:
-        return _ViewOutcome(status=SKIPPED, sparse_points=sparse.count,
-                            reason=f"{sparse.count} SfM point(s) observed, fewer than min_points={dcfg.min_points}")
+        dropped = f" ({n_behind} more dropped as seen through a surface)" if n_behind else ""
+        return _ViewOutcome(status=SKIPPED, sparse_points=sparse.count, behind_surface=n_behind,
+                            reason=f"{sparse.count} SfM point(s) observed{dropped}, fewer than "
+                                   f"min_points={dcfg.min_points}")
     try:
         vd = densify_view(image, sparse, view.K, prior=ctx.prior, refiner=ctx.refiner,
                           alignment=dcfg.alignment, lam=dcfg.lam)

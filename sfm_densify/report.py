@@ -52,7 +52,8 @@ class ViewRecord:
     reason : why the view was skipped (names the file or what was missing).
     image_id : COLMAP image id.
     width, height : undistorted view size, pixels.
-    sparse_points : SfM points used as sparse depth (after the holdout).
+    sparse_points : SfM points used as sparse depth (after the holdout, the mask, the
+        points behind a surface and the collisions).
     collisions : observations dropped because a nearer one fell in the same pixel.
     behind_surface : 2-image SfM points dropped as lying behind the surface of the points
         around them (``behind_surface_ratio``).

@@ -150,9 +150,11 @@ def behind_surface(
 
     Parameters
     ----------
-    uv : (N, 2) pixel coordinates of the view's observations.
-    z : (N,) their camera depths (any unit).
-    track_length : (N,) images that observe each point.
+    uv : (N, 2) pixel coordinates of the view's observations (finite).
+    z : (N,) their camera depths (any unit; finite and positive, as
+        :func:`observations` returns them).
+    track_length : (N,) observations in each point's track (COLMAP's
+        ``track.length()``; one per image in practice).
     image_diagonal : the view's diagonal, pixels.
     ratio : depth factor over the farthest neighbour (> 1).
     neighbours : 3+-image points compared (at least 4 of them must lie within the radius).
