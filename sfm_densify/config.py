@@ -191,7 +191,7 @@ class DepthConfig(_Section):
     holdout_seed: int = option(0, "Seed of the holdout split.", minimum=0)
     behind_surface_ratio: float = option(
         2.0, "Drop an SfM point seen by 2 images only that lies more than this factor farther than every "
-             "one of its (up to 8) nearest points of 3+ images within 10% of the image diagonal (at least "
+             "one of its (up to 8) nearest points of 3+ images within 15% of the image diagonal (at least "
              "4 must be there): the view would see it through their surface, so it is a window's "
              "reflection or a match on repeated structure. Nearer points are kept (poles in front of "
              "walls). 0 = keep every point.", unit="depth factor", minimum=1.0, min_exclusive=True,

@@ -134,7 +134,7 @@ def observations(
 
 def behind_surface(
     uv: np.ndarray, z: np.ndarray, track_length: np.ndarray, image_diagonal: float, *,
-    ratio: float = 2.0, neighbours: int = 8, radius: float = 0.1,
+    ratio: float = 2.0, neighbours: int = 8, radius: float = 0.15,
 ) -> np.ndarray:
     """Which 2-image SfM points lie far behind the surface that better-seen points around
     them describe.

@@ -121,7 +121,7 @@ def _surface_grid(depth=1.0):
 
 def test_behind_surface_drops_a_two_image_point_seen_through_a_surface():
     uv, z, tl = _surface_grid()
-    probe = np.array([[101.0, 99.0], [101.0, 139.0], [61.0, 59.0], [141.0, 101.0], [61.0, 141.0], [300.0, 100.0],
+    probe = np.array([[101.0, 99.0], [101.0, 139.0], [61.0, 59.0], [141.0, 101.0], [61.0, 141.0], [400.0, 100.0],
                       [191.0, 100.0]])
     # far behind (x3), slightly behind (x1.5), in front (a pole), far but seen by 3 images,
     # exactly at the factor, outside the surface, at its edge (neighbours on one side only)
@@ -149,8 +149,8 @@ def test_behind_surface_needs_enough_surrounding_points_and_valid_settings():
     uv, z, tl = _surface_grid()
     # 3 better-seen points within the radius (10% of a 160 px diagonal) are too few; 4 (230 px) do
     probe_uv, probe_z, probe_tl = np.vstack([uv, [[105.0, 105.0]]]), np.concatenate([z, [3.0]]), np.concatenate([tl, [2]])
-    assert not behind_surface(probe_uv, probe_z, probe_tl, 160.0).any()
-    assert behind_surface(probe_uv, probe_z, probe_tl, 230.0)[-1]
+    assert not behind_surface(probe_uv, probe_z, probe_tl, 160.0, radius=0.1).any()
+    assert behind_surface(probe_uv, probe_z, probe_tl, 230.0, radius=0.1)[-1]
     # fewer than 4 better-seen points in the view
     assert not behind_surface(uv[:3], z[:3] * [1, 1, 5], np.array([3, 3, 2]), 1000.0).any()
     with pytest.raises(ValueError, match="ratio > 1"):
