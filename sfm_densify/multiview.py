@@ -6,8 +6,9 @@ and improves it where the other views' images say otherwise, on the CPU.
 Method
 ------
 * **Source views.** For each view, the K best neighbours in the SfM model: many shared
-  points, and a median triangulation angle between ``min_angle`` and ``max_angle``
-  (:func:`select_sources`). Any registered view may serve as a source.
+  points, and a triangulation angle (the 75th percentile over those points) between
+  ``min_angle`` and ``max_angle`` (:func:`select_sources`). Any registered view may
+  serve as a source.
 * **Hypotheses as whole maps.** A hypothesis is a depth map of the view. The search
   tests, per pixel, the current estimate, the current estimate scaled by a few factors
   (refinement) and the current estimate shifted by a few pixels up, down, left and right
@@ -267,13 +268,19 @@ def to_grey(rgb: np.ndarray) -> np.ndarray:
 
 def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optional[list[int]] = None,
                    min_angle_deg: float = 2.0, max_angle_deg: float = 45.0, min_shared: int = 10,
-                   tracks=None) -> dict[int, list[int]]:
+                   angle_percentile: float = 75.0, tracks=None) -> dict[int, list[int]]:
     """The ``k`` best source views of each view, from the SfM model.
 
-    A pair's score is its number of shared points times an angle weight: the median
-    triangulation angle of the shared points (the angle at the point between the two
-    camera centres) counts fully between ``min_angle_deg`` and ``max_angle_deg``, less
-    below (down to 0 at half of it), and not at all above twice the maximum.
+    A pair's score is its number of shared points times an angle weight: the
+    ``angle_percentile`` percentile of the shared points' triangulation angles (the angle
+    at the point between the two camera centres) counts fully between ``min_angle_deg``
+    and ``max_angle_deg``, less below (down to 0 at half of it), and not at all above
+    twice the maximum. A high percentile rather than the median: a camera walking down a
+    street sees most shared points far ahead, near the direction of travel, at well under
+    a degree, while the facades and signs beside it are seen at several degrees; with the
+    median, lund's view 20 lost its two neighbours (median 0.55 and 1.0 degrees, 75th
+    percentile 2.6 and 5.3) and its sources were views that do not see a sign in front of
+    it. Pairs whose whole baseline is small (all angles under a degree) stay out.
 
     Parameters
     ----------
@@ -290,6 +297,8 @@ def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optiona
     from .geometry import camera_center
     from .scene import TrackTable
 
+    if not 0.0 <= angle_percentile <= 100.0:
+        raise ValueError(f"angle_percentile must lie in [0, 100], got {angle_percentile}")
     cand = set(candidates) if candidates is not None else {i for i, im in rec.images.items() if im.has_pose}
     wanted = set(image_ids)
     out: dict[int, list[int]] = {i: [] for i in image_ids}
@@ -309,17 +318,21 @@ def select_sources(rec, image_ids: list[int], k: int = 4, *, candidates: Optiona
     va, vb = centers[rows[a]] - P, centers[rows[b]] - P
     cosang = np.sum(va * vb, 1) / np.maximum(np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1), 1e-12)
     angle = np.arccos(np.clip(cosang, -1, 1))
-    # per pair: the count of shared points and the median angle (np.median's convention)
+    # per pair: the count of shared points and the percentile of their angles
+    # (np.percentile's linear convention)
     key = rows[a] * len(everyone) + rows[b]
     order = np.lexsort((angle, key))
     key, angle = key[order], angle[order]
     first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     count = np.diff(np.r_[first, len(key)])
-    median = 0.5 * (angle[first + (count - 1) // 2] + angle[first + count // 2])
+    at = angle_percentile / 100.0 * (count - 1)
+    below = np.floor(at).astype(np.int64)
+    above = np.minimum(below + 1, count - 1)
+    pair_angle = angle[first + below] + (at - below) * (angle[first + above] - angle[first + below])
     pair_a = np.asarray(everyone)[key[first] // len(everyone)]
     pair_b = np.asarray(everyone)[key[first] % len(everyone)]
     scored: dict[int, list] = {i: [] for i in image_ids}
-    for ia, ib, n, m in zip(pair_a.tolist(), pair_b.tolist(), count.tolist(), median.tolist()):
+    for ia, ib, n, m in zip(pair_a.tolist(), pair_b.tolist(), count.tolist(), pair_angle.tolist()):
         if n < min_shared:
             continue
         ang = float(np.degrees(m))

@@ -535,3 +535,39 @@ def test_the_default_preset_measures_distinctness_only_where_pixels_beyond_reach
     off = DensifyConfig.from_preset("default", mv_extrapolation=0.0).resolved().depth
     assert multiview_params(off).distinct_factors == ()
     assert multiview_params(DepthConfig()).distinct_factors == ()
+
+
+def _corridor_model(centres: dict) -> pycolmap.Reconstruction:
+    """Views (id -> camera centre, all looking down +z) of a corridor: 70 points far ahead
+    near the direction of travel and 30 on the walls 2 units to either side, 2-4 ahead;
+    every view observes every point (exact projections)."""
+    rng = np.random.default_rng(0)
+    far = np.stack([rng.uniform(-0.5, 0.5, 70), rng.uniform(-0.5, 0.5, 70), rng.uniform(20, 30, 70)], 1)
+    side = np.stack([np.where(np.arange(30) % 2, 2.0, -2.0), rng.uniform(-1, 1, 30), rng.uniform(2, 4, 30)], 1)
+    X = np.concatenate([far, side])
+    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[200.0, 320.0, 240.0])
+    cam.camera_id = 1
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
+    pids = [rec.add_point3D(x, pycolmap.Track()) for x in X]
+    for i, c in centres.items():
+        xy = cam.img_from_cam(X - np.asarray(c, dtype=np.float64))
+        im = pycolmap.Image(name=f"v{i}.png", camera_id=1, image_id=i,
+                            points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]))
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), -np.asarray(c, float)))
+        for k, pid in enumerate(pids):
+            rec.add_observation(pid, pycolmap.TrackElement(i, k))
+    return rec
+
+
+def test_source_selection_keeps_a_neighbour_ahead_and_drops_one_without_baseline():
+    from sfm_densify.multiview import select_sources
+
+    # 2: 0.5 ahead (the far points at ~0.01 degrees, the walls at ~5): the median angle
+    # of the shared points is tiny, their 75th percentile is not; 3: 0.02 to the side (all
+    # under 0.5 degrees); 4: 0.6 to the side (far points ~1.4, walls ~8 degrees)
+    rec = _corridor_model({1: (0, 0, 0), 2: (0, 0, 0.5), 3: (0.02, 0, 0), 4: (0.6, 0, 0)})
+    assert select_sources(rec, [1], 4) == {1: [2, 4]}  # both with full weight: 100 shared points, ties by id
+    assert select_sources(rec, [1], 4, angle_percentile=50) == {1: [4]}  # the median drops the one ahead
+    with pytest.raises(ValueError, match="angle_percentile"):
+        select_sources(rec, [1], 4, angle_percentile=120)
