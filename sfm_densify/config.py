@@ -237,7 +237,9 @@ class DepthConfig(_Section):
         False, "Refine each view's depth photometrically against its neighbouring views (multi-view "
                "stage; on in the default preset, off in fast).", flag="--multiview/--no-multiview")
     mv_sources: int = option(
-        4, "Neighbouring views each view's depth is checked against photometrically (multi-view stage).",
+        4, "Neighbouring views each view's depth is checked against photometrically (multi-view stage): "
+           "those sharing the most SfM points with it, at a triangulation angle (75th percentile over the "
+           "shared points) of 2-45 degrees.",
         unit="views", minimum=1, maximum=16)
     mv_window: int = option(
         5, "Side of the NCC window of the multi-view stage's last search round and of its long-range "
