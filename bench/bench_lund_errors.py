@@ -2,7 +2,7 @@
 
 Usage::
 
-    python bench/bench_lund_errors.py OUT [--seed 0] [--baseline OUT2]
+    python bench/bench_lund_errors.py OUT [--seed 0] [--baseline OUT2] [--crops worst.png]
 
 ``OUT`` is a finished run of ``../shared/data/photos/lund`` with 10% of the tracks withheld
 at ``--seed`` (``python bench/bench_realdata.py --sets lund`` writes them under
@@ -11,7 +11,13 @@ summed relative error: by track length, by the point's reprojection error, by th
 confidence at the observation (``OUT/confidence``), for the observations off by more than a factor 1.25 (delta1 failures), and for the withheld
 points whose observations err in opposite directions (too far in one image, too near in
 another: a wrong reference, which no depth map can match in both). ``--baseline`` scores
-a second output at the same observations. Skips when the data set is absent.
+a second output at the same observations. ``--crops PNG`` draws the observations that
+add most to the REL sum, one row each: the photo around the point in up to 3 images of
+its track (the cross: where each image observed it), then the depth map around it
+coloured against the reference (turbo: green at the reference's depth, to dark red at
+4x farther, to dark blue at 4x nearer; black: no depth). A reference whose crosses sit on different things
+(two of a row of identical dormers) is a mismatched track. Skips when the data set is
+absent.
 """
 
 from __future__ import annotations
@@ -29,9 +35,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photos"
 
 def withheld_observations(out: Path, seed: int) -> dict:
     """Per withheld observation of the views that ``out`` holds a depth map of: view
-    name, reference depth (output units), predicted depth (0 = none), point id, track
-    length, reprojection error (px) and fusion confidence (0-255, -1 without the PNG), as
-    arrays."""
+    name, pixel (u, v) in the undistorted view, reference depth (output units),
+    predicted depth (0 = none), point id, track length, reprojection error (px) and fusion
+    confidence (0-255, -1 without the PNG), as arrays."""
     import json
 
     from sfm_densify.geometry import sample_at
@@ -46,7 +52,7 @@ def withheld_observations(out: Path, seed: int) -> dict:
     rec = read_reconstruction(DATA / "sparse" / "0")
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
     ws = Workspace(out)
-    cols = {k: [] for k in ("view", "ref", "pred", "point", "track", "reproj", "confidence")}
+    cols = {k: [] for k in ("view", "uv", "ref", "pred", "point", "track", "reproj", "confidence")}
     for view, _, _ in iter_views(rec):
         if view is None:
             continue
@@ -57,6 +63,7 @@ def withheld_observations(out: Path, seed: int) -> dict:
         if len(z) == 0:
             continue
         cols["view"].append([view.name] * len(z))
+        cols["uv"].append(uv)
         cols["ref"].append(z * scale)
         cols["pred"].append(sample_at(np.load(npy), uv)[0])
         conf = ws.confidence_path(view.name)
@@ -72,6 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("out", type=Path)
     ap.add_argument("--seed", type=int, default=0, help="holdout seed of the run")
     ap.add_argument("--baseline", type=Path, default=None, help="a second output, scored alike")
+    ap.add_argument("--crops", type=Path, default=None,
+                    help="write a PNG of the observations that add most to the REL sum (see above)")
+    ap.add_argument("--crops-count", type=int, default=16, help="rows of --crops (observations)")
     args = ap.parse_args(argv)
     if not (DATA / "sparse" / "0").is_dir():
         print(f"skip: {DATA} is absent (the shared data set is not on this machine)")
@@ -114,7 +124,75 @@ def main(argv=None) -> int:
             mb = m & (base > 0)
             line += f" {rel_b[mb].mean() if mb.any() else float('nan'):12.4f}"
         print(line)
+    if args.crops:
+        order = np.argsort(-rel, kind="stable")[: args.crops_count]
+        write_crops(args.crops, args.out, o, order[rel[order] > 0])
+        print(f"wrote {args.crops}: the {min(args.crops_count, int(ok.sum()))} observations that add most to the REL sum")
     return 0
+
+
+#: crops: half side (px) of each tile, and the tiles' colour scale (a factor 4 from the
+#: reference to either end)
+CROP_HALF = 100
+CROP_RANGE = 4.0
+
+
+def write_crops(path: Path, out: Path, o: dict, rows) -> None:
+    """A PNG of the withheld observations ``rows`` (indices into ``o``, as
+    :func:`withheld_observations` returns), one row of tiles each (see the module
+    docstring); written with the project's PNG encoder (safe after ``import pycolmap``)."""
+    import cv2
+
+    from sfm_densify.imageio import encode_png
+    from sfm_densify.scene import read_reconstruction
+    from sfm_densify.workspace import Workspace
+
+    rec = read_reconstruction(DATA / "sparse" / "0")
+    ws = Workspace(out)
+    S = CROP_HALF
+
+    def crop(img, x, y):
+        pad = cv2.copyMakeBorder(img, S, S, S, S, cv2.BORDER_CONSTANT)
+        c = pad[int(round(y)):int(round(y)) + 2 * S, int(round(x)):int(round(x)) + 2 * S].copy()
+        cv2.drawMarker(c, (S, S), (255, 0, 0), cv2.MARKER_CROSS, 14, 2)
+        return c
+
+    def label(tile, *texts):
+        for k, text in enumerate(texts):
+            y = 16 + 18 * k
+            cv2.putText(tile, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3)
+            cv2.putText(tile, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
+        return tile
+
+    images = {}
+    lines = []
+    for i in rows:
+        pid, name = int(o["point"][i]), str(o["view"][i])
+        elements = sorted(rec.points3D[pid].track.elements, key=lambda e: rec.images[e.image_id].name != name)
+        tiles = []
+        for el in elements[:3]:
+            im = rec.images[el.image_id]
+            if im.name not in images:
+                bgr = cv2.imread(str(DATA / "images" / im.name))
+                images[im.name] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr is not None else None
+            if images[im.name] is None:
+                continue
+            x, y = im.points2D[el.point2D_idx].xy
+            tiles.append(label(crop(images[im.name], x, y), im.name))
+        depth = np.load(ws.depth_paths(name)[0])
+        ref, pred = float(o["ref"][i]), float(o["pred"][i])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(0.5 + 0.5 * np.log(depth / ref) / np.log(CROP_RANGE), 0, 1)
+        colour = cv2.applyColorMap((np.nan_to_num(t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
+        colour[~(depth > 0)] = 0
+        u, v = o["uv"][i]
+        tiles.append(label(crop(colour, u, v), f"{name} point {pid}", f"{int(o['track'][i])} images",
+                           f"ref {ref:.2f} pred {pred:.2f}"))
+        while len(tiles) < 4:
+            tiles.insert(len(tiles) - 1, np.zeros_like(tiles[-1]))
+        lines.append(np.hstack(tiles))
+    if lines:
+        Path(path).write_bytes(encode_png(np.vstack(lines)))
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ Usage::
 
 * ``../shared/data/photos/{lund,kermit}``: densified from their ``sparse/0`` with 10% of
   the SfM tracks withheld (holdout seeds as given); REL and delta1 at every image that
-  observed a withheld track; seconds per view of the whole run. Also per track length,
-  and (a diagnostic; the plain score stays the measure) without the withheld
+  observed a withheld track; seconds per view of the whole run. Also per track length
+  (REL and, for the tracks of 3 or more images together, delta1: a 2-image track's
+  reference is one pair's triangulation, which no other image checks), and (a
+  diagnostic; the plain score stays the measure) without the withheld
   observations that lie more than 2x behind the surface of the SfM points around them
   (reflections, mismatches: a depth map holds the visible surface).
 * ``../shared/data/rgbd/redwood_open3d``: 5 RGB-D frames with poses (``trajectory.log``,
@@ -62,11 +64,13 @@ def photos(name: str, out: Path, presets: list[str], seeds: list[int]) -> dict:
                                                                         float(r.report.get("scale", 1.0))))
     print(f"\n== {name}: 10% of tracks withheld")
     print(f"{'preset':10s} {'seed':>4s} {'REL':>8s} {'delta1':>8s} {'obs':>6s} {'s/view':>7s} {'points':>8s}   "
-          + "   ".join(f"REL / obs, tracks {k}" for k in TRACK_BINS) + "   REL / delta1 / obs, not behind")
+          + "   ".join(f"REL / obs, tracks {k}" for k in TRACK_BINS)
+          + "   REL / delta1 / obs, tracks >=3   REL / delta1 / obs, not behind")
     for (preset, seed), m in res.items():
         print(f"{preset:10s} {seed:4d} {m['rel']:8.4f} {m['delta1']:8.4f} {m['n']:6d} {m['s_per_view']:7.2f} "
               f"{m['fused_points']:8d}   " + "   ".join(
                   f"{m['by_track'][k]['rel']:.4f} / {m['by_track'][k]['n']:4d}" for k in TRACK_BINS)
+              + "   {rel:.4f} / {delta1:.4f} / {n:4d}".format(**m["by_track"][">=3"])
               + "   {rel:.4f} / {delta1:.4f} / {n:4d}".format(**m["by_track"]["not behind"]))
     return {f"{p}_s{s}": m for (p, s), m in res.items()}
 
@@ -74,13 +78,16 @@ def photos(name: str, out: Path, presets: list[str], seeds: list[int]) -> dict:
 #: withheld tracks grouped by their length (images observing the point): a point seen in
 #: 2 images is triangulated from one pair, and its own depth is the least certain
 TRACK_BINS = {"2": (2, 2), "3": (3, 3), ">=4": (4, 10**9)}
+#: and all but the 2-image tracks together (key ">=3"), whose references a second pair checks
+LONG_TRACKS = (3, 10**9)
 
 
 def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: float) -> dict:
     """REL and delta1 of an output's depth maps at the withheld observations, per track length.
 
     The pipeline's own ``heldout`` score (10% of tracks, ``seed``; one observation
-    weighted as another), over the withheld tracks of each :data:`TRACK_BINS` length, and
+    weighted as another), over the withheld tracks of each :data:`TRACK_BINS` length, of
+    :data:`LONG_TRACKS` (key ``">=3"``), and
     (key ``"not behind"``) over the withheld observations that are not themselves behind
     the surface of the SfM points around them (:func:`sfm_densify.sparse.behind_surface`
     over all the view's points): a depth map holds the visible surface, and such a
@@ -96,7 +103,7 @@ def heldout_by_track_length(model_dir: Path, out_dir: Path, seed: int, scale: fl
     rec = read_reconstruction(model_dir)
     held = heldout_point_ids(rec.points3D.keys(), 0.1, seed)
     bins = {key: {p for p in held if lo <= rec.points3D[p].track.length() <= hi}
-            for key, (lo, hi) in TRACK_BINS.items()}
+            for key, (lo, hi) in {**TRACK_BINS, ">=3": LONG_TRACKS}.items()}
     records = {key: [] for key in (*bins, "not behind")}
     ws = Workspace(out_dir)
     for view, _, _ in iter_views(rec):
