@@ -29,6 +29,12 @@ Method
 * **Scene planes.** Dominant planes of the SfM points (:func:`scene_planes`: floors,
   walls, facades) give one more first-round hypothesis map each: the depth at which
   the pixel's ray meets the plane, where that lies within the SfM points' height range.
+* **Thin structures** (opt-in: ``thin_random``). A pole a few pixels wide before a
+  textured wall loses every square window to the wall. Where a window holds a colour
+  edge and matches poorly, a PatchMatch (random depths, the neighbours' depths along
+  four scans, small steps) with bilateral-weighted NCC (each window pixel weighted by
+  its colour's likeness to the centre's, as in COLMAP) finds nearer depths that the
+  structure's own pixels confirm (:func:`_thin_structures`).
 * **Cost.** Each source image is warped into the view through the hypothesis depth;
   the normalised cross-correlation (NCC) over a square window is computed with box
   filters (so a hypothesis map costs one warp per pixel and source, whatever the window
@@ -151,6 +157,22 @@ class MultiViewParams:
         ``view_plane_share`` of them as inliers, are hypotheses of the first round (0: off).
         A wall with too few SfM points for a scene plane still has sweep matches on its
         textured patches; its plane carries their depth across the rest of it.
+    thin_random, thin_window, thin_sigma_colour, thin_mixed, thin_poor_ncc, thin_keep_ncc, thin_min_ncc, thin_margin, thin_unique :
+        after the rounds and the edge pass, structures thinner than the windows
+        (:func:`_thin_structures`; off by default): a pixel whose NCC is below
+        ``thin_poor_ncc`` and whose ``thin_window`` window holds a colour edge (the mean of
+        its pixels' colour weights exp(-|c_q - c_p|^2 / (2 ``thin_sigma_colour``^2)), RGB
+        0-255, below ``thin_mixed``) is searched again with bilateral-weighted NCC, unless
+        that NCC at its own depth reaches ``thin_keep_ncc``: ``thin_random`` random nearer
+        depths per pixel (0: off), its neighbours' along scans, small steps; it takes a
+        nearer depth that reaches ``thin_min_ncc``, costs ``thin_margin`` less than its own
+        and ``thin_unique`` less than at 0.8x and 1.25x that depth. With 4 random depths, on
+        the object scene's 4 views with the pole, the pole's pixels within 2% went from
+        0.21 / 0.39 / 0.26 / 0.15 to 0.50 / 0.43 / 0.67 / 0.77 and the views' REL from
+        0.0147 / 0.0132 / 0.0151 / 0.0200 to 0.0108 / 0.0133 / 0.0111 / 0.0117, for 0.05 s
+        of a 640x480 object view and 0.11-0.13 s of a weak_room view (2 cores); on the lund
+        photos it changed REL by -0.0033 / +0.0013 / +0.0019 at holdout seeds 0 / 1 / 2
+        and took 0.3-1 s more per view (see the README), hence off by default.
     """
 
     window: int = 7
@@ -197,6 +219,15 @@ class MultiViewParams:
     edge_min_ncc: float = 0.5
     edge_ratio: float = 1.1
     distinct_factors: tuple = ()
+    thin_random: int = 0
+    thin_window: int = 7
+    thin_sigma_colour: float = 25.0
+    thin_mixed: float = 0.75
+    thin_poor_ncc: float = 0.8
+    thin_keep_ncc: float = 0.6
+    thin_min_ncc: float = 0.6
+    thin_margin: float = 0.1
+    thin_unique: float = 0.25
 
     def __post_init__(self) -> None:
         per_round = (self.round_scales, self.round_shifts, self.round_directions, self.round_windows)
@@ -223,6 +254,15 @@ class MultiViewParams:
                 raise ValueError(f"edge_window must be odd and at least 3, got {self.edge_window}")
             if not self.edge_ratio > 1.0:
                 raise ValueError(f"edge_ratio must be above 1, got {self.edge_ratio}")
+        if self.thin_random < 0:
+            raise ValueError(f"thin_random must be 0 (off) or more, got {self.thin_random}")
+        if self.thin_window < 3 or self.thin_window % 2 == 0:
+            raise ValueError(f"thin_window must be odd and at least 3, got {self.thin_window}")
+        if not self.thin_sigma_colour > 0:
+            raise ValueError(f"thin_sigma_colour must be positive, got {self.thin_sigma_colour}")
+        for name in ("thin_mixed", "thin_poor_ncc", "thin_keep_ncc", "thin_min_ncc"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
 
 
 @dataclass
@@ -812,7 +852,8 @@ def _median_ratio(ratio: np.ndarray, ksize: int) -> np.ndarray:
 
 
 def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiViewParams,
-            extra: tuple = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            extra: tuple = (), colour: Optional[np.ndarray] = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Optional[np.ndarray]]:
     """Winner-take-all over hypothesis maps built from the current estimate, one round per
     entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
     first round too, each to beat the kept hypothesis by its own margin. The long-range
@@ -850,10 +891,15 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
         # standard recall at 2% fell 0.992 -> 0.989), and the small window's NCC, higher,
         # let more edge pixels through fusion's single-view rule (precision 0.985 -> 0.975)
         current = _sharpen_depth_edges(level, current, params)[0]
+    thin = None
+    if params.thin_random and colour is not None:
+        current, thin = _thin_structures(level, colour, current, best_ncc, params)
     if params.subsample_steps:
         # sub-step precision: a parabola through the costs of small scale changes
-        current = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
-    return current, best_ncc, textured
+        refined = _parabola_refine(level, current, params.subsample_steps, params.window, params, ncc, textured)
+        # the thin structures keep their own sub-step depth: a square window mixes the background
+        current = refined if thin is None else np.where(thin, current, refined)
+    return current, best_ncc, textured, thin
 
 
 #: edge sharpening: a pixel moves only where the depth EDGE_BACKING px on its other side
@@ -985,6 +1031,332 @@ def _propagate_to_poor_matches(level: _Level, current: np.ndarray, params: Multi
         if not taken:
             break
     return current
+
+
+# ---------------------------------------------------------------------------- thin structures
+
+
+@nb.njit(**_JIT)
+def _hash_uniform(i, j, k, seed):
+    """A uniform number in [0, 1) from the integers (i, j, k, seed) (SplitMix64 finaliser):
+    the same for a pixel whatever the thread that draws it."""
+    x = np.uint64(i) * np.uint64(0x9E3779B97F4A7C15) ^ np.uint64(j) * np.uint64(0xBF58476D1CE4E5B9)
+    x ^= np.uint64(k) * np.uint64(0x94D049BB133111EB) ^ np.uint64(seed)
+    x ^= x >> np.uint64(30)
+    x *= np.uint64(0xBF58476D1CE4E5B9)
+    x ^= x >> np.uint64(27)
+    x *= np.uint64(0x94D049BB133111EB)
+    x ^= x >> np.uint64(31)
+    return np.float64(x >> np.uint64(11)) / 9007199254740992.0
+
+
+@nb.njit(**_JIT)
+def _window_weights(i, j, ref, colour, r, colour_lut, spatial, wt, rv):
+    """Bilateral weights of pixel (i, j)'s window into wt, its grey values into rv; returns
+    (sum of weights, weighted mean, weighted variance, mean colour weight: 1 where the
+    window holds one colour, small where it holds a colour edge or colourful texture).
+    ``colour_lut[k]``: the colour weight at a squared RGB distance of k (0 beyond its
+    end); ``spatial`` ((2r + 1)^2,): the distance weights."""
+    c0, c1, c2 = colour[i, j, 0], colour[i, j, 1], colour[i, j, 2]
+    n_lut = colour_lut.shape[0]
+    sw = 0.0
+    sr = 0.0
+    srr = 0.0
+    sc = 0.0
+    q = 0
+    for a in range(-r, r + 1):
+        for b in range(-r, r + 1):
+            d0 = colour[i + a, j + b, 0] - c0
+            d1 = colour[i + a, j + b, 1] - c1
+            d2 = colour[i + a, j + b, 2] - c2
+            k = int(d0 * d0 + d1 * d1 + d2 * d2)
+            wc = colour_lut[k] if k < n_lut else 0.0
+            w = wc * spatial[q]
+            sc += wc
+            g = ref[i + a, j + b]
+            wt[q] = w
+            rv[q] = g
+            sw += w
+            sr += w * g
+            srr += w * g * g
+            q += 1
+    mr = sr / sw
+    return sw, mr, srr / sw - mr * mr, sc / q
+
+
+@nb.njit(**_JIT)
+def _bilateral_cost(i, j, d, wt, rv, sw, mr, var_r, xv, yv, Ms, es, srcs, sizes, r, best_k, few_penalty, c):
+    """The bilateral-weighted photometric cost of depth ``d`` (a fronto-parallel window)
+    at pixel (i, j): 1 - NCC over the best ``best_k`` sources that see the whole window,
+    with :func:`_cost`'s one-source penalty; 1.5 without evidence. ``c``: (n_src,) scratch.
+
+    The window's projection into a source is affine in the window offsets before the
+    division (the rays xv, yv are evenly spaced), so each sample costs a few additions."""
+    n_src = Ms.shape[0]
+    x0 = xv[j]
+    y0 = yv[i]
+    dx = xv[1] - xv[0] if xv.shape[0] > 1 else 0.0
+    dy = yv[1] - yv[0] if yv.shape[0] > 1 else 0.0
+    for s in range(n_src):
+        M = Ms[s]
+        e = es[s]
+        src = srcs[s]
+        umax = sizes[s, 1] - 1.001
+        vmax = sizes[s, 0] - 1.001
+        # numerators and denominator at the window's centre, and their steps per row / column
+        u0 = d * (M[0, 0] * x0 + M[0, 1] * y0 + M[0, 2]) + e[0]
+        v0 = d * (M[1, 0] * x0 + M[1, 1] * y0 + M[1, 2]) + e[1]
+        z0 = d * (M[2, 0] * x0 + M[2, 1] * y0 + M[2, 2]) + e[2]
+        ua, va, za = d * M[0, 1] * dy, d * M[1, 1] * dy, d * M[2, 1] * dy
+        ub, vb, zb = d * M[0, 0] * dx, d * M[1, 0] * dx, d * M[2, 0] * dx
+        ss = 0.0
+        sss = 0.0
+        ssr = 0.0
+        ok = True
+        q = 0
+        for a in range(-r, r + 1):
+            ur = u0 + a * ua
+            vr = v0 + a * va
+            zr = z0 + a * za
+            for b in range(-r, r + 1):
+                z = zr + b * zb
+                if z <= 1e-9:
+                    ok = False
+                    break
+                iz = 1.0 / z
+                u = (ur + b * ub) * iz - 0.5
+                v = (vr + b * vb) * iz - 0.5
+                if not (u >= 0.0 and v >= 0.0 and u <= umax and v <= vmax):
+                    ok = False
+                    break
+                iu = int(u)
+                iv = int(v)
+                fa = u - iu
+                fb = v - iv
+                top = src[iv, iu] + fa * (src[iv, iu + 1] - src[iv, iu])
+                bottom = src[iv + 1, iu] + fa * (src[iv + 1, iu + 1] - src[iv + 1, iu])
+                S = top + fb * (bottom - top)
+                w = wt[q]
+                ss += w * S
+                sss += w * S * S
+                ssr += w * S * rv[q]
+                q += 1
+            if not ok:
+                break
+        c[s] = 1.5
+        if ok:
+            ms = ss / sw
+            var_s = sss / sw - ms * ms
+            if var_s > 1e-6:
+                ncc = (ssr / sw - ms * mr) / math.sqrt(var_s * var_r)
+                c[s] = 1.0 - min(1.0, max(-1.0, ncc))
+    k = min(best_k, n_src)
+    c.sort()
+    n_ok = 0
+    acc = 0.0
+    while n_ok < k and c[n_ok] < 1.5:
+        acc += c[n_ok]
+        n_ok += 1
+    if n_ok == 0 or (n_ok < k and few_penalty >= 1.5):
+        return 1.5
+    return acc / n_ok + (few_penalty if n_ok < k else 0.0)
+
+
+@nb.njit(parallel=True, **_JIT)
+def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, sizes, r, colour_lut, spatial,
+                 min_var, max_mixed, best_k, few_penalty, lo, n_random, n_scans, keep_cost, take_cost, seed, out_depth,
+                 out_cost, own_cost, out_distinct):
+    """PatchMatch for nearer depths over the zone pixels (ys, xs) (``index``: (h, w) their
+    position in the list, -1 elsewhere), with bilateral-weighted costs
+    (:func:`_bilateral_cost`, (2r + 1)^2 windows).
+
+    ``own_cost``: the cost at the current depth; a pixel whose window holds no colour
+    edge (mean colour weight, :func:`_window_weights`, of ``max_mixed`` or more), is
+    texture-less or has an own cost of at most ``keep_cost`` is left as it is (out_cost 9). The others test
+    ``n_random`` depths drawn log-uniformly between ``lo`` and 1/1.05 of their own, then,
+    along ``n_scans`` rounds of scans down, up, right and left, the depth of the previous
+    pixel where it is that much nearer than their own and, for a zone pixel, costs at
+    most ``take_cost`` (a pole's depth carried along it); a pixel whose best is such a
+    depth is refined by 1% steps and a parabola through 0.5% either side, and
+    ``out_distinct`` is how much more the cost is at 0.8x and 1.25x that depth (the
+    lower of the two; 0 elsewhere). out_depth / out_cost: the best found (the current
+    depth / 9 for those left)."""
+    m = len(ys)
+    h, w = current.shape
+    side = 2 * r + 1
+    n_src = Ms.shape[0]
+    wts = np.empty((m, side * side))
+    rvs = np.empty((m, side * side))
+    stats = np.empty((m, 3))
+    for t in nb.prange(m):
+        i = ys[t]
+        j = xs[t]
+        c = np.empty(n_src)
+        stats[t, 0], stats[t, 1], stats[t, 2], mixed = _window_weights(i, j, ref, colour, r, colour_lut, spatial,
+                                                                       wts[t], rvs[t])
+        d0 = np.float64(current[i, j])
+        out_depth[t] = d0
+        out_cost[t] = 9.0  # left as it is
+        own_cost[t] = 9.0
+        if stats[t, 2] < min_var or mixed >= max_mixed:
+            continue
+        own = _bilateral_cost(i, j, d0, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
+                              es, srcs, sizes, r, best_k, few_penalty, c)
+        own_cost[t] = own
+        if own <= keep_cost:
+            continue
+        out_cost[t] = own
+        top = d0 / 1.05
+        if top <= lo:
+            continue
+        for k in range(n_random):
+            d = lo * math.exp(_hash_uniform(i, j, k, seed) * math.log(top / lo))
+            cc = _bilateral_cost(i, j, d, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms, es,
+                                 srcs, sizes, r, best_k, few_penalty, c)
+            if cc < out_cost[t]:
+                out_cost[t] = cc
+                out_depth[t] = d
+    for direction in range(4 * n_scans):  # down, up (over columns); right, left (over rows); repeated
+        direction = direction % 4
+        n_lines = w if direction < 2 else h
+        length = h if direction < 2 else w
+        for ln in nb.prange(n_lines):
+            line = np.int64(ln)  # prange's index may be unsigned: keep the pixel indices int64
+            c = np.empty(n_src)
+            for pos in range(1, length):
+                p = np.int64(pos if direction % 2 == 0 else length - 1 - pos)
+                q = p - 1 if direction % 2 == 0 else p + 1
+                si, sj, pi, pj = (p, line, q, line) if direction < 2 else (line, p, line, q)
+                ts = index[si, sj]
+                if ts < 0 or out_cost[ts] >= 9.0:
+                    continue
+                tp = index[pi, pj]
+                if tp >= 0 and out_cost[tp] > take_cost:
+                    continue  # a zone pixel that found nothing to give
+                d = out_depth[tp] if tp >= 0 else np.float64(current[pi, pj])
+                if not (0.0 < d < current[si, sj] / 1.05) or d == out_depth[ts]:
+                    continue
+                cc = _bilateral_cost(si, sj, d, wts[ts], rvs[ts], stats[ts, 0], stats[ts, 1], stats[ts, 2], xv, yv,
+                                     Ms, es, srcs, sizes, r, best_k, few_penalty, c)
+                if cc < out_cost[ts]:
+                    out_cost[ts] = cc
+                    out_depth[ts] = d
+    for t in nb.prange(m):
+        i = ys[t]
+        j = xs[t]
+        out_distinct[t] = 0.0
+        if out_cost[t] > take_cost or not (out_depth[t] < current[i, j] / 1.05):
+            continue
+        c = np.empty(n_src)
+        for f in (0.99, 1.01):
+            d = out_depth[t] * f
+            cc = _bilateral_cost(i, j, d, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms, es,
+                                 srcs, sizes, r, best_k, few_penalty, c)
+            if cc < out_cost[t]:
+                out_cost[t] = cc
+                out_depth[t] = d
+        # below the steps: the vertex of a parabola through the costs 0.5% either side
+        d = out_depth[t]
+        cm = _bilateral_cost(i, j, d * 0.995, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
+                             es, srcs, sizes, r, best_k, few_penalty, c)
+        cp = _bilateral_cost(i, j, d * 1.005, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
+                             es, srcs, sizes, r, best_k, few_penalty, c)
+        curv = cm + cp - 2.0 * out_cost[t]
+        if curv > 0.0 and cm < 1.5 and cp < 1.5:
+            out_depth[t] = d * (1.0 + 0.005 * min(1.0, max(-1.0, 0.5 * (cm - cp) / curv)))
+        d = out_depth[t]
+        lower = _bilateral_cost(i, j, d * 0.8, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
+                                es, srcs, sizes, r, best_k, few_penalty, c)
+        upper = _bilateral_cost(i, j, d * 1.25, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
+                                es, srcs, sizes, r, best_k, few_penalty, c)
+        out_distinct[t] = min(lower, upper) - out_cost[t]
+
+
+#: thin structures: a connected patch of changed pixels (8-neighbours, working resolution)
+#: smaller than this is put back (a random depth that matched by chance)
+THIN_MIN_PIXELS = 8
+#: thin structures: rounds of the four scans
+THIN_SCANS = 2
+
+
+def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box_ncc: np.ndarray,
+                     params: MultiViewParams) -> tuple[np.ndarray, int]:
+    """Depths for structures thinner than the search's windows (poles, pipes, a sign's
+    post), by PatchMatch with colour-weighted windows.
+
+    The search's square windows straddle a structure a few pixels wide and the
+    background behind it, and the better textured background wins them: such a pole
+    keeps the wall's depth. A pixel whose window holds a colour edge (mean colour weight
+    below ``params.thin_mixed``) and matches poorly at its depth (the search's NCC below
+    ``params.thin_poor_ncc``) is searched again with bilateral-weighted NCC (each window
+    pixel weighted by its colour's likeness to the centre's and its distance, as in
+    COLMAP), which sees the structure's pixels only: ``params.thin_random`` random depths
+    per pixel, the depths of the previous pixel along four scans (down, up, right,
+    left), then small steps (:func:`_thin_search`). A pixel takes the depth found where
+    its NCC is at least ``params.thin_min_ncc``, its cost is lower than at its own depth
+    (within 2%) by ``params.thin_margin``, it is nearer than its own by more than
+    ``params.sweep_min_change`` (log depth; no upper bound: the object scene's pole
+    stands at a third of the wall's depth behind it), in a connected patch of at least
+    :data:`THIN_MIN_PIXELS` such pixels.
+
+    Parameters
+    ----------
+    level : the working resolution's :class:`_Level`.
+    colour : (h, w, 3) float32 RGB of the view at that resolution, 0-255.
+    current : (h, w) float32 depth (camera z), 0 = none.
+    box_ncc : (h, w) float32 the search's NCC at that depth; the taken pixels' is replaced.
+    params : :class:`MultiViewParams` (the ``thin_*`` fields).
+
+    Returns
+    -------
+    (h, w) float32 depth, and the (h, w) bool mask of the pixels that changed (None:
+    no pixel was searched).
+    """
+    import cv2
+
+    r = params.thin_window // 2
+    # the colour weight by squared RGB distance (to 1e-6), and the distance weights
+    two_sc2 = 2.0 * params.thin_sigma_colour ** 2
+    colour_lut = np.exp(-np.arange(int(np.ceil(two_sc2 * np.log(1e6))) + 1) / two_sc2)
+    a, b = np.mgrid[-r:r + 1, -r:r + 1]
+    spatial = np.exp(-(a * a + b * b) / (2.0 * max(r, 1) ** 2)).ravel()
+    h, w = current.shape
+    valid = current > 0
+    if not valid.any() or h <= 2 * r or w <= 2 * r:
+        return current, None
+    zone = valid & (box_ncc < params.thin_poor_ncc)
+    zone[:r] = zone[h - r:] = False
+    zone[:, :r] = zone[:, w - r:] = False
+    ys, xs = np.nonzero(zone)
+    if not len(ys):
+        return current, None
+    index = np.full((h, w), -1, np.int64)
+    index[ys, xs] = np.arange(len(ys))
+    lo = float(np.percentile(current[valid], 1) * params.sweep_range[0])
+    depth = np.empty(len(ys), np.float64)
+    cost = np.empty(len(ys), np.float64)
+    own = np.empty(len(ys), np.float64)
+    distinct = np.empty(len(ys), np.float64)
+    _thin_search(index, ys, xs, current, level.ref, colour, level.xv, level.yv, level.src_M, level.src_e,
+                 level.src_images, level.src_sizes, r, colour_lut, spatial, params.min_texture ** 2, params.thin_mixed,
+                 params.best_k, params.few_sources_penalty, lo, params.thin_random, THIN_SCANS,
+                 1.0 - params.thin_keep_ncc, 1.0 - params.thin_min_ncc, 0, depth, cost, own, distinct)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        change = np.abs(np.log(depth / current[ys, xs]))
+    # nearer only: a structure in front of what the window saw; farther changes were wrong
+    # more often than right (object scene, view_003: 16% right, against 61% before)
+    take = ((cost <= 1.0 - params.thin_min_ncc) & (cost + params.thin_margin < own) & (depth < current[ys, xs])
+            & (change > params.sweep_min_change) & (distinct >= params.thin_unique))
+    mask = np.zeros((h, w), np.uint8)
+    mask[ys[take], xs[take]] = 1
+    _, label, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    take &= (stats[:, cv2.CC_STAT_AREA] >= THIN_MIN_PIXELS)[label[ys, xs]]
+    out = current.copy()
+    out[ys[take], xs[take]] = depth[take].astype(np.float32)
+    box_ncc[ys[take], xs[take]] = (1.0 - cost[take]).astype(np.float32)
+    taken = np.zeros((h, w), np.bool_)
+    taken[ys[take], xs[take]] = True
+    return out, taken
 
 
 def plane_sweep(grey: np.ndarray, depth: np.ndarray, K: np.ndarray, sources: list[SourceView], rel: list,
@@ -1345,13 +1717,17 @@ def refine_depth(ref_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from
                                  support=lambda z: plane_support(planes, z, T, half.xv, half.yv))
         extra += hyps
         n_planes = len(hyps)
-    d_h, ncc_h, textured_h = _search(half, prior_h, prior_h, params, extra=extra)
+    colour_h = _resize(np.asarray(ref_rgb, dtype=np.float32), (half.h, half.w)) if params.thin_random else None
+    d_h, ncc_h, textured_h, thin_h = _search(half, prior_h, prior_h, params, extra=extra, colour=colour_h)
     timings["search"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where((prior_h > 0) & (d_h > 0), d_h / prior_h, 0.0).astype(np.float32)
     if params.ratio_median:
-        ratio = _median_ratio(ratio, params.ratio_median)
+        # the thin structures' pixels keep theirs: a pole a few pixels wide is a minority
+        # of most 5 x 5 windows
+        median = _median_ratio(ratio, params.ratio_median)
+        ratio = median if thin_h is None else np.where(thin_h, ratio, median)
     out = np.empty((H, W), np.float32)
     _upsample_ratio(ratio, half.ref, grey, depth, out)
     import cv2

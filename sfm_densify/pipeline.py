@@ -865,7 +865,8 @@ def multiview_params(d: DepthConfig) -> MultiViewParams:
                            round_windows=(d.mv_window + 2,) + (d.mv_window,) * (rounds - 1),
                            full_window=d.mv_window + 4, prior_weight=d.mv_prior_weight,
                            sweep_planes=d.mv_sweep_planes, view_planes=d.mv_view_planes,
-                           long_range_passes=d.mv_long_range_passes, long_range_window=d.mv_window)
+                           long_range_passes=d.mv_long_range_passes, long_range_window=d.mv_window,
+                           thin_random=d.mv_thin_random)
 
 
 class _MultiViewSources:

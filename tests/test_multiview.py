@@ -211,6 +211,39 @@ def test_a_silhouette_grown_by_3_pixels_is_put_back_on_the_true_edge_by_the_smal
         MultiViewParams(edge_shifts=(0,))
 
 
+def test_a_pole_thinner_than_the_windows_gets_its_depth_from_the_colour_weighted_search():
+    """A textured pole 9 px wide (4-5 px at the working resolution) 4 m away before a
+    textured wall at 8 m; the prior is the wall's depth everywhere (no SfM point on the
+    pole). The square windows straddle the pole and the wall, and the wall wins them;
+    the colour-weighted PatchMatch finds the pole, and leaves the wall as it was."""
+    from dataclasses import replace
+
+    pole = quad(-0.06, 0.06, -6, 6, 4.0, color=(0.8, 0.3, 0.2))
+    wall = quad(-16, 16, -12, 12, 8.0, color=(0.3, 0.5, 0.8))
+    box = quad(-1.5, -0.9, 0.4, 1.4, 3.0, color=(0.5, 0.8, 0.4))  # a near box: the view's depth range
+    views = render_views(scene(pole, wall, box), CENTERS + ([0.0, 0.3, 0.0],))
+    ref = views[1]
+    gt = ref.depth
+    on_pole = (gt > 3.5) & (gt < 6.0)
+    assert 8 <= on_pole[120].sum() <= 10
+    prior = np.where(on_pole, np.float32(8.0), gt)  # the wall's depth across the pole
+    rows = slice(20, 220)
+    res = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1),
+                       replace(MultiViewParams(), thin_random=4))
+    err = np.abs(res.depth / np.where(gt > 0, gt, 1) - 1)[rows][on_pole[rows]]
+    assert np.mean(err < 0.02) > 0.4 and np.mean(err < 0.05) > 0.65  # was at 100% (8 m for 4 m)
+    off = refine_depth(ref.rgb, prior, ref.K, ref.cam_from_world, _sources(views, 1))  # off by default
+    off_err = np.abs(off.depth / np.where(gt > 0, gt, 1) - 1)[rows][on_pole[rows]]
+    assert np.mean(off_err < 0.05) < 0.4 and np.mean(off_err < 0.02) < 0.25
+    err = np.abs(res.depth / np.where(gt > 0, gt, 1) - 1)
+    # the wall 12 px and more from the pole is where the search without the pass leaves it
+    cols = np.abs(np.arange(gt.shape[1]) - np.flatnonzero(on_pole[120]).mean()) > 12
+    wall_px = (gt > 6.0)[rows] & cols[None, :]
+    assert wall_px.mean() > 0.5
+    assert np.median(err[rows][wall_px]) < 0.005
+    assert np.mean(np.abs(res.depth[rows][wall_px] / off.depth[rows][wall_px] - 1) < 1e-3) > 0.98
+
+
 def test_a_wall_interpolation_pulled_forward_gets_the_depth_of_its_scene_plane():
     """The same wall with the sweep off: the plane fitted to its SfM points (given in the
     world frame) is tested as a hypothesis and wins; without it the prior stays."""
@@ -452,6 +485,13 @@ def test_long_range_settings_are_checked_and_reach_the_stage_from_the_options():
     p = multiview_params(DepthConfig(mv_long_range_passes=3, mv_window=7))
     assert (p.long_range_passes, p.long_range_window, p.round_windows) == (3, 7, (9, 7))
     assert multiview_params(DepthConfig()).long_range_passes == 2
+    assert multiview_params(DepthConfig(mv_thin_random=4)).thin_random == 4
+    assert multiview_params(DepthConfig()).thin_random == MultiViewParams().thin_random == 0
+    for bad, match in (({"thin_window": 6}, "thin_window must be odd"), ({"thin_random": -1}, "thin_random"),
+                       ({"thin_min_ncc": 1.5}, r"thin_min_ncc must lie in \[0, 1\]"),
+                       ({"thin_sigma_colour": 0.0}, "thin_sigma_colour")):
+        with pytest.raises(ValueError, match=match):
+            MultiViewParams(**bad)
 
 
 def test_round_settings_of_different_lengths_are_refused():
