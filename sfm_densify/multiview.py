@@ -858,7 +858,13 @@ def _search(level: _Level, init: np.ndarray, prior: np.ndarray, params: MultiVie
     entry of ``params.round_scales``; ``extra`` ``(map, margin)`` pairs are tested in the
     first round too, each to beat the kept hypothesis by its own margin. The long-range
     propagation (:func:`_propagate_to_poor_matches`) runs after the first round when
-    there is a later one, which refines what it brings (and gives the score)."""
+    there is a later one, which refines what it brings (and gives the score). With
+    ``colour`` ((h, w, 3) RGB at the level's resolution) and ``params.thin_random``, the
+    thin-structure pass (:func:`_thin_structures`) runs after the edge pass.
+
+    Returns (depth, score, textured, thin): (h, w) maps; ``thin`` the bool mask of the
+    pixels the thin-structure pass changed, or None.
+    """
     h, w = level.h, level.w
     cost = np.empty((h, w), np.float32)
     ncc = np.empty((h, w), np.float32)
@@ -1280,7 +1286,7 @@ THIN_SCANS = 2
 
 
 def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box_ncc: np.ndarray,
-                     params: MultiViewParams) -> tuple[np.ndarray, int]:
+                     params: MultiViewParams) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """Depths for structures thinner than the search's windows (poles, pipes, a sign's
     post), by PatchMatch with colour-weighted windows.
 
@@ -1290,11 +1296,14 @@ def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box
     below ``params.thin_mixed``) and matches poorly at its depth (the search's NCC below
     ``params.thin_poor_ncc``) is searched again with bilateral-weighted NCC (each window
     pixel weighted by its colour's likeness to the centre's and its distance, as in
-    COLMAP), which sees the structure's pixels only: ``params.thin_random`` random depths
-    per pixel, the depths of the previous pixel along four scans (down, up, right,
-    left), then small steps (:func:`_thin_search`). A pixel takes the depth found where
-    its NCC is at least ``params.thin_min_ncc``, its cost is lower than at its own depth
-    (within 2%) by ``params.thin_margin``, it is nearer than its own by more than
+    COLMAP), which sees the structure's pixels only, unless that NCC at its own depth
+    reaches ``params.thin_keep_ncc``: ``params.thin_random`` random nearer depths per
+    pixel, the depths of the previous pixel along four scans (down, up, right, left),
+    then small steps (:func:`_thin_search`). A pixel takes the depth found where its NCC
+    is at least ``params.thin_min_ncc``, its cost is lower than at its own depth by
+    ``params.thin_margin`` and than at 0.8x and 1.25x the depth found by
+    ``params.thin_unique`` (a distinct minimum: on the lund photos, brick and ivy matched
+    nearer depths by chance), it is nearer than its own by more than
     ``params.sweep_min_change`` (log depth; no upper bound: the object scene's pole
     stands at a third of the wall's depth behind it), in a connected patch of at least
     :data:`THIN_MIN_PIXELS` such pixels.
