@@ -126,8 +126,11 @@ def main(argv=None) -> int:
         print(line)
     if args.crops:
         order = np.argsort(-rel, kind="stable")[: args.crops_count]
-        write_crops(args.crops, args.out, o, order[rel[order] > 0])
-        print(f"wrote {args.crops}: the {min(args.crops_count, int(ok.sum()))} observations that add most to the REL sum")
+        rows = order[rel[order] > 0]
+        if write_crops(args.crops, args.out, o, rows):
+            print(f"wrote {args.crops}: the {len(rows)} observations that add most to the REL sum")
+        else:
+            print(f"{args.crops} not written: no observation with an error")
     return 0
 
 
@@ -137,10 +140,13 @@ CROP_HALF = 100
 CROP_RANGE = 4.0
 
 
-def write_crops(path: Path, out: Path, o: dict, rows) -> None:
+def write_crops(path: Path, out: Path, o: dict, rows) -> bool:
     """A PNG of the withheld observations ``rows`` (indices into ``o``, as
     :func:`withheld_observations` returns), one row of tiles each (see the module
-    docstring); written with the project's PNG encoder (safe after ``import pycolmap``)."""
+    docstring); written with the project's PNG encoder (safe after ``import pycolmap``).
+    The photo tiles are cut from the original images at the track's observations, the
+    depth tile from the undistorted view (lund's cameras differ by under 1 px). Returns
+    whether a PNG was written."""
     import cv2
 
     from sfm_densify.imageio import encode_png
@@ -193,6 +199,7 @@ def write_crops(path: Path, out: Path, o: dict, rows) -> None:
         lines.append(np.hstack(tiles))
     if lines:
         Path(path).write_bytes(encode_png(np.vstack(lines)))
+    return bool(lines)
 
 
 if __name__ == "__main__":

@@ -168,9 +168,9 @@ class MultiViewParams:
         nearer depth that reaches ``thin_min_ncc``, costs ``thin_margin`` less than its own
         and ``thin_unique`` less than at 0.8x and 1.25x that depth. With 4 random depths, on
         the object scene's 4 views with the pole, the pole's pixels within 2% went from
-        0.21 / 0.39 / 0.26 / 0.15 to 0.50 / 0.43 / 0.67 / 0.77 and the views' REL from
-        0.0147 / 0.0132 / 0.0151 / 0.0200 to 0.0108 / 0.0133 / 0.0111 / 0.0117, for 0.05 s
-        of a 640x480 object view and 0.11-0.13 s of a weak_room view (2 cores); on the lund
+        0.21 / 0.39 / 0.26 / 0.15 to 0.49 / 0.45 / 0.68 / 0.77 and the views' REL from
+        0.0147 / 0.0132 / 0.0151 / 0.0200 to 0.0109 / 0.0133 / 0.0111 / 0.0119, for 0.04 s
+        of a 640x480 object view and 0.07 s of a weak_room view (2 cores); on the lund
         photos it changed REL by -0.0033 / +0.0013 / +0.0019 at holdout seeds 0 / 1 / 2
         and took 0.3-1 s more per view (see the README), hence off by default.
     """
@@ -263,6 +263,9 @@ class MultiViewParams:
         for name in ("thin_mixed", "thin_poor_ncc", "thin_keep_ncc", "thin_min_ncc"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("thin_margin", "thin_unique"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be 0 or more, got {getattr(self, name)}")
 
 
 @dataclass
@@ -1170,41 +1173,40 @@ def _bilateral_cost(i, j, d, wt, rv, sw, mr, var_r, xv, yv, Ms, es, srcs, sizes,
 
 @nb.njit(parallel=True, **_JIT)
 def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, sizes, r, colour_lut, spatial,
-                 min_var, max_mixed, best_k, few_penalty, lo, n_random, n_scans, keep_cost, take_cost, seed, out_depth,
+                 min_var, best_k, few_penalty, lo, near, n_random, n_scans, keep_cost, take_cost, seed, out_depth,
                  out_cost, own_cost, out_distinct):
     """PatchMatch for nearer depths over the zone pixels (ys, xs) (``index``: (h, w) their
     position in the list, -1 elsewhere), with bilateral-weighted costs
     (:func:`_bilateral_cost`, (2r + 1)^2 windows).
 
-    ``own_cost``: the cost at the current depth; a pixel whose window holds no colour
-    edge (mean colour weight, :func:`_window_weights`, of ``max_mixed`` or more), is
-    texture-less or has an own cost of at most ``keep_cost`` is left as it is (out_cost 9). The others test
-    ``n_random`` depths drawn log-uniformly between ``lo`` and 1/1.05 of their own, then,
-    along ``n_scans`` rounds of scans down, up, right and left, the depth of the previous
-    pixel where it is that much nearer than their own and, for a zone pixel, costs at
-    most ``take_cost`` (a pole's depth carried along it); a pixel whose best is such a
-    depth is refined by 1% steps and a parabola through 0.5% either side, and
-    ``out_distinct`` is how much more the cost is at 0.8x and 1.25x that depth (the
-    lower of the two; 0 elsewhere). out_depth / out_cost: the best found (the current
-    depth / 9 for those left)."""
+    ``own_cost``: the cost at the current depth; a pixel whose window is texture-less or
+    whose own cost is at most ``keep_cost`` is left as it is (out_cost 9). The others test
+    ``n_random`` depths drawn log-uniformly between ``lo`` and ``near`` times their own,
+    then, along ``n_scans`` rounds of scans down, up, right and left, the depth of the
+    previous pixel where it is under ``near`` times their own and, for a listed pixel,
+    costs at most ``take_cost`` (a pole's depth carried along it); a pixel whose best is
+    such a depth is refined by 1% steps either side of it and a parabola through 0.5%
+    either side, and ``out_distinct`` is how much more the cost is at 0.8x and 1.25x that
+    depth (the lower of the two; -1 where either has no evidence, 0 for the others).
+    out_depth / out_cost: the best found (the current depth / 9 for those left)."""
     m = len(ys)
     h, w = current.shape
     side = 2 * r + 1
     n_src = Ms.shape[0]
-    wts = np.empty((m, side * side))
-    rvs = np.empty((m, side * side))
+    wts = np.empty((m, side * side), np.float32)  # float32: a listed pixel costs 392 bytes
+    rvs = np.empty((m, side * side), np.float32)
     stats = np.empty((m, 3))
     for t in nb.prange(m):
         i = ys[t]
         j = xs[t]
         c = np.empty(n_src)
-        stats[t, 0], stats[t, 1], stats[t, 2], mixed = _window_weights(i, j, ref, colour, r, colour_lut, spatial,
-                                                                       wts[t], rvs[t])
+        stats[t, 0], stats[t, 1], stats[t, 2], _ = _window_weights(i, j, ref, colour, r, colour_lut, spatial,
+                                                                   wts[t], rvs[t])
         d0 = np.float64(current[i, j])
         out_depth[t] = d0
         out_cost[t] = 9.0  # left as it is
         own_cost[t] = 9.0
-        if stats[t, 2] < min_var or mixed >= max_mixed:
+        if stats[t, 2] < min_var:
             continue
         own = _bilateral_cost(i, j, d0, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
                               es, srcs, sizes, r, best_k, few_penalty, c)
@@ -1212,7 +1214,7 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
         if own <= keep_cost:
             continue
         out_cost[t] = own
-        top = d0 / 1.05
+        top = d0 * near
         if top <= lo:
             continue
         for k in range(n_random):
@@ -1222,8 +1224,8 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
             if cc < out_cost[t]:
                 out_cost[t] = cc
                 out_depth[t] = d
-    for direction in range(4 * n_scans):  # down, up (over columns); right, left (over rows); repeated
-        direction = direction % 4
+    for scan in range(4 * n_scans):  # down, up (over columns); right, left (over rows); repeated
+        direction = scan % 4
         n_lines = w if direction < 2 else h
         length = h if direction < 2 else w
         for ln in nb.prange(n_lines):
@@ -1240,7 +1242,7 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
                 if tp >= 0 and out_cost[tp] > take_cost:
                     continue  # a zone pixel that found nothing to give
                 d = out_depth[tp] if tp >= 0 else np.float64(current[pi, pj])
-                if not (0.0 < d < current[si, sj] / 1.05) or d == out_depth[ts]:
+                if not (0.0 < d < current[si, sj] * near) or d == out_depth[ts]:
                     continue
                 cc = _bilateral_cost(si, sj, d, wts[ts], rvs[ts], stats[ts, 0], stats[ts, 1], stats[ts, 2], xv, yv,
                                      Ms, es, srcs, sizes, r, best_k, few_penalty, c)
@@ -1251,11 +1253,12 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
         i = ys[t]
         j = xs[t]
         out_distinct[t] = 0.0
-        if out_cost[t] > take_cost or not (out_depth[t] < current[i, j] / 1.05):
+        if out_cost[t] > take_cost or not (out_depth[t] < current[i, j] * near):
             continue
         c = np.empty(n_src)
+        base = out_depth[t]
         for f in (0.99, 1.01):
-            d = out_depth[t] * f
+            d = base * f
             cc = _bilateral_cost(i, j, d, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms, es,
                                  srcs, sizes, r, best_k, few_penalty, c)
             if cc < out_cost[t]:
@@ -1275,7 +1278,22 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
                                 es, srcs, sizes, r, best_k, few_penalty, c)
         upper = _bilateral_cost(i, j, d * 1.25, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
                                 es, srcs, sizes, r, best_k, few_penalty, c)
-        out_distinct[t] = min(lower, upper) - out_cost[t]
+        # 1.5: the window leaves every source there, no evidence of a distinct minimum
+        out_distinct[t] = min(lower, upper) - out_cost[t] if max(lower, upper) < 1.5 else -1.0
+
+
+@nb.njit(parallel=True, **_JIT)
+def _thin_candidates(ys, xs, ref, colour, r, colour_lut, spatial, min_var, max_mixed, out):
+    """out[t]: whether the window of pixel (ys[t], xs[t]) holds a colour edge (mean
+    colour weight, :func:`_window_weights`, below ``max_mixed``) and texture (weighted
+    variance of at least ``min_var``); nothing is kept, so that only these pixels' windows
+    are stored for the search."""
+    side = 2 * r + 1
+    for t in nb.prange(len(ys)):
+        wt = np.empty(side * side, np.float32)
+        rv = np.empty(side * side, np.float32)
+        _, _, var, mixed = _window_weights(ys[t], xs[t], ref, colour, r, colour_lut, spatial, wt, rv)
+        out[t] = (mixed < max_mixed) & (var >= min_var)
 
 
 #: thin structures: a connected patch of changed pixels (8-neighbours, working resolution)
@@ -1319,7 +1337,7 @@ def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box
     Returns
     -------
     (h, w) float32 depth, and the (h, w) bool mask of the pixels that changed (None:
-    no pixel was searched).
+    no pixel qualified for the search).
     """
     import cv2
 
@@ -1328,7 +1346,7 @@ def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box
     two_sc2 = 2.0 * params.thin_sigma_colour ** 2
     colour_lut = np.exp(-np.arange(int(np.ceil(two_sc2 * np.log(1e6))) + 1) / two_sc2)
     a, b = np.mgrid[-r:r + 1, -r:r + 1]
-    spatial = np.exp(-(a * a + b * b) / (2.0 * max(r, 1) ** 2)).ravel()
+    spatial = np.exp(-(a * a + b * b) / (2.0 * r ** 2)).ravel()
     h, w = current.shape
     valid = current > 0
     if not valid.any() or h <= 2 * r or w <= 2 * r:
@@ -1337,25 +1355,28 @@ def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box
     zone[:r] = zone[h - r:] = False
     zone[:, :r] = zone[:, w - r:] = False
     ys, xs = np.nonzero(zone)
+    listed = np.empty(len(ys), np.bool_)
+    _thin_candidates(ys, xs, level.ref, colour, r, colour_lut, spatial, params.min_texture ** 2, params.thin_mixed,
+                     listed)
+    ys, xs = ys[listed], xs[listed]
     if not len(ys):
         return current, None
     index = np.full((h, w), -1, np.int64)
     index[ys, xs] = np.arange(len(ys))
     lo = float(np.percentile(current[valid], 1) * params.sweep_range[0])
+    near = math.exp(-params.sweep_min_change)  # a depth taken is nearer than this times the pixel's
     depth = np.empty(len(ys), np.float64)
     cost = np.empty(len(ys), np.float64)
     own = np.empty(len(ys), np.float64)
     distinct = np.empty(len(ys), np.float64)
     _thin_search(index, ys, xs, current, level.ref, colour, level.xv, level.yv, level.src_M, level.src_e,
-                 level.src_images, level.src_sizes, r, colour_lut, spatial, params.min_texture ** 2, params.thin_mixed,
-                 params.best_k, params.few_sources_penalty, lo, params.thin_random, THIN_SCANS,
+                 level.src_images, level.src_sizes, r, colour_lut, spatial, params.min_texture ** 2,
+                 params.best_k, params.few_sources_penalty, lo, near, params.thin_random, THIN_SCANS,
                  1.0 - params.thin_keep_ncc, 1.0 - params.thin_min_ncc, 0, depth, cost, own, distinct)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        change = np.abs(np.log(depth / current[ys, xs]))
     # nearer only: a structure in front of what the window saw; farther changes were wrong
     # more often than right (object scene, view_003: 16% right, against 61% before)
-    take = ((cost <= 1.0 - params.thin_min_ncc) & (cost + params.thin_margin < own) & (depth < current[ys, xs])
-            & (change > params.sweep_min_change) & (distinct >= params.thin_unique))
+    take = ((cost <= 1.0 - params.thin_min_ncc) & (cost + params.thin_margin < own) & (depth < near * current[ys, xs])
+            & (distinct >= params.thin_unique))
     mask = np.zeros((h, w), np.uint8)
     mask[ys[take], xs[take]] = 1
     _, label, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)

@@ -489,7 +489,8 @@ def test_long_range_settings_are_checked_and_reach_the_stage_from_the_options():
     assert multiview_params(DepthConfig()).thin_random == MultiViewParams().thin_random == 0
     for bad, match in (({"thin_window": 6}, "thin_window must be odd"), ({"thin_random": -1}, "thin_random"),
                        ({"thin_min_ncc": 1.5}, r"thin_min_ncc must lie in \[0, 1\]"),
-                       ({"thin_sigma_colour": 0.0}, "thin_sigma_colour")):
+                       ({"thin_sigma_colour": 0.0}, "thin_sigma_colour"),
+                       ({"thin_unique": -0.1}, "thin_unique must be 0 or more")):
         with pytest.raises(ValueError, match=match):
             MultiViewParams(**bad)
 
