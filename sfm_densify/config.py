@@ -275,9 +275,9 @@ class DepthConfig(_Section):
            "is under 0.8 and its 7-pixel window (at the stage's half resolution) holds a colour edge, a "
            "PatchMatch with colour-weighted windows (each window pixel weighted by how like the centre's its "
            "colour is) tests this many random nearer depths per pixel, its neighbours' depths along four "
-           "scans, then 1% steps and a parabola through 0.5%; a pixel takes a depth nearer than its own (by 5% or more) that matches with NCC "
-           "0.6 or more, 0.1 better than its own and 0.25 better than at 0.8x and 1.25x that depth, in a "
-           "connected patch of 8 or more pixels. 0: off, the default; 4 helps object-centred captures "
+           "scans, then 1% steps and a parabola through 0.5%; a pixel takes a depth nearer than its own "
+           "(by 5% or more) that matches with NCC 0.6 or more, 0.1 better than its own and 0.25 better than "
+           "at 0.8x and 1.25x that depth, in a connected patch of 8 or more pixels. 0: off, the default; 4 helps object-centred captures "
            "with thin parts (see the README) and costs 0.04-0.08 s per 640x480 view.",
         unit="depths per pixel", minimum=0, maximum=64)
     mv_scene_planes: int = option(

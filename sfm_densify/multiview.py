@@ -1173,14 +1173,15 @@ def _bilateral_cost(i, j, d, wt, rv, sw, mr, var_r, xv, yv, Ms, es, srcs, sizes,
 
 @nb.njit(parallel=True, **_JIT)
 def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, sizes, r, colour_lut, spatial,
-                 min_var, best_k, few_penalty, lo, near, n_random, n_scans, keep_cost, take_cost, seed, out_depth,
-                 out_cost, own_cost, out_distinct):
+                 best_k, few_penalty, lo, near, n_random, n_scans, keep_cost, take_cost, out_depth, out_cost,
+                 own_cost, out_distinct):
     """PatchMatch for nearer depths over the zone pixels (ys, xs) (``index``: (h, w) their
     position in the list, -1 elsewhere), with bilateral-weighted costs
     (:func:`_bilateral_cost`, (2r + 1)^2 windows).
 
-    ``own_cost``: the cost at the current depth; a pixel whose window is texture-less or
-    whose own cost is at most ``keep_cost`` is left as it is (out_cost 9). The others test
+    The pixels are :func:`_thin_candidates` (a colour edge and texture in the window).
+    ``own_cost``: the cost at the current depth; a pixel whose own cost is at most
+    ``keep_cost`` is left as it is (out_cost 9). The others test
     ``n_random`` depths drawn log-uniformly between ``lo`` and ``near`` times their own,
     then, along ``n_scans`` rounds of scans down, up, right and left, the depth of the
     previous pixel where it is under ``near`` times their own and, for a listed pixel,
@@ -1205,9 +1206,6 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
         d0 = np.float64(current[i, j])
         out_depth[t] = d0
         out_cost[t] = 9.0  # left as it is
-        own_cost[t] = 9.0
-        if stats[t, 2] < min_var:
-            continue
         own = _bilateral_cost(i, j, d0, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms,
                               es, srcs, sizes, r, best_k, few_penalty, c)
         own_cost[t] = own
@@ -1218,7 +1216,7 @@ def _thin_search(index, ys, xs, current, ref, colour, xv, yv, Ms, es, srcs, size
         if top <= lo:
             continue
         for k in range(n_random):
-            d = lo * math.exp(_hash_uniform(i, j, k, seed) * math.log(top / lo))
+            d = lo * math.exp(_hash_uniform(i, j, k, 0) * math.log(top / lo))
             cc = _bilateral_cost(i, j, d, wts[t], rvs[t], stats[t, 0], stats[t, 1], stats[t, 2], xv, yv, Ms, es,
                                  srcs, sizes, r, best_k, few_penalty, c)
             if cc < out_cost[t]:
@@ -1370,9 +1368,9 @@ def _thin_structures(level: _Level, colour: np.ndarray, current: np.ndarray, box
     own = np.empty(len(ys), np.float64)
     distinct = np.empty(len(ys), np.float64)
     _thin_search(index, ys, xs, current, level.ref, colour, level.xv, level.yv, level.src_M, level.src_e,
-                 level.src_images, level.src_sizes, r, colour_lut, spatial, params.min_texture ** 2,
-                 params.best_k, params.few_sources_penalty, lo, near, params.thin_random, THIN_SCANS,
-                 1.0 - params.thin_keep_ncc, 1.0 - params.thin_min_ncc, 0, depth, cost, own, distinct)
+                 level.src_images, level.src_sizes, r, colour_lut, spatial, params.best_k,
+                 params.few_sources_penalty, lo, near, params.thin_random, THIN_SCANS, 1.0 - params.thin_keep_ncc,
+                 1.0 - params.thin_min_ncc, depth, cost, own, distinct)
     # nearer only: a structure in front of what the window saw; farther changes were wrong
     # more often than right (object scene, view_003: 16% right, against 61% before)
     take = ((cost <= 1.0 - params.thin_min_ncc) & (cost + params.thin_margin < own) & (depth < near * current[ys, xs])
