@@ -371,6 +371,19 @@ class FusionConfig(_Section):
     single_view_score: float = option(
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
+    ground_fill: bool = option(
+        False, "Ground fill: a pixel that fusion filters out, whose photometric score is under "
+               "--ground-fill-score, whose depth map surface slopes less than about 45 degrees and whose "
+               "depth lies more than 5% in front of the scene's ground plane (a surface interpolated across "
+               "objects, floating above a floor few views see) has the ground's depth along its ray "
+               "integrated twice instead, where that point lies within the footprint of the SfM points "
+               "(their convex hull in the plane) and no neighbour sees through it. The depth maps are not "
+               "changed. Needs the ground plane that the multi-view stage's scene planes find "
+               "(scene_stats.json) and its scores. On in the default preset, off in fast.",
+        flag="--ground-fill/--no-ground-fill")
+    ground_fill_score: float = option(
+        0.5, "Photometric score (windowed NCC, 0-1) under which a filtered pixel counts as unconfirmed "
+             "for --ground-fill.", unit="NCC", minimum=0.0, maximum=1.0)
     mesh: bool = option(True, "Write OUT/mesh.ply (marching cubes of the TSDF).", flag="--mesh/--no-mesh")
     tile_size: int = option(
         0, "Edge of a spatial fusion tile (a multiple of 16). Each tile fuses only the views that reach it, "
@@ -562,6 +575,7 @@ PRESETS: dict[str, DensifyConfig] = {
     # (README, Measured)
     "default": DensifyConfig(depth=DepthConfig(multiview=True, planar_edge_softness=4.0),
                              fusion=FusionConfig(min_triangulation_deg=2.0, single_view_twice=True,
-                                                 visibility_filter=True, free_space_tol=0.02),
+                                                 visibility_filter=True, free_space_tol=0.02,
+                                                 ground_fill=True),
                              preset="default"),
 }

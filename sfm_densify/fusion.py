@@ -885,21 +885,190 @@ class FilterRule:
     min_triangulation_deg: float = 0.0
     single_view_twice: bool = False
     single_view_score: float = 0.5
+    ground_fill: bool = False
+    ground_fill_score: float = 0.5
 
 
 @dataclass
 class ViewCheck:
-    """One view's fusion account: the depth to fuse, the confidence map, counts, and the
-    depth to integrate a second time (single-view rule) or None."""
+    """One view's fusion account: the depth to fuse, the confidence map, counts, the
+    depth to integrate a second time (single-view rule) or None, and the ground depth to
+    integrate twice in place of filtered pixels (ground fill) or None."""
 
     depth: np.ndarray
     confidence: np.ndarray
     stats: dict
     twice: Optional[np.ndarray] = None
+    fill: Optional[np.ndarray] = None
+
+
+#: ground fill: a filtered pixel's depth must lie this much (relative) in front of the
+#: ground plane along its ray (a surface floating above the ground, not the ground)
+GROUND_FILL_GAP = 0.05
+#: ground fill: the depth map's surface at the pixel must face up at least this much
+#: (|cos| of its normal's angle to the ground's normal; 0.7: within about 45 degrees of
+#: level): a bridge interpolated across objects over a floor slopes gently, while a
+#: facade or a cabinet front, filtered in front of its own wall, stands upright and the
+#: ground behind it lies inside the house
+GROUND_FILL_MIN_COS = 0.7
+#: a plane is the ground only if at most this share of the SfM points lies below it (by
+#: more than the inlier distance): a floor or flat ground bounds the scene from below; on
+#: a sloping, cambered street (the lund photos) every level plane has 15-60% below it
+GROUND_MAX_BELOW = 0.05
+
+
+@dataclass
+class GroundPlane:
+    """The scene's ground or floor, for fusion's ground fill (:func:`ground_fill`).
+
+    Attributes
+    ----------
+    plane : (4,) ``(n, c)`` with unit normal n pointing up: ``n . X + c = 0`` (world
+        frame, the units of the poses it is used with).
+    basis : (2, 3) orthonormal axes in the plane; a point's in-plane coordinates are
+        ``basis @ X``.
+    footprint : (F, 3) rows ``(a, b, e)``: the convex hull of the scene's SfM points in
+        the plane is where ``a u + b v + e <= 0`` for every row (a room's walls bound it).
+    """
+
+    plane: np.ndarray
+    basis: np.ndarray
+    footprint: np.ndarray
+
+    def scaled(self, s: float) -> "GroundPlane":
+        """The same ground in coordinates multiplied by ``s`` (SfM units -> output units)."""
+        fp = self.footprint.copy()
+        fp[:, 2] *= s
+        return GroundPlane(np.r_[self.plane[:3], self.plane[3] * s], self.basis.copy(), fp)
+
+    def shifted(self, origin: np.ndarray) -> "GroundPlane":
+        """The same ground in a frame whose origin is at world point ``origin`` (3,)."""
+        o = np.asarray(origin, np.float64).reshape(3)
+        fp = self.footprint.copy()
+        fp[:, 2] += fp[:, :2] @ (self.basis @ o)
+        return GroundPlane(np.r_[self.plane[:3], self.plane[3] + self.plane[:3] @ o], self.basis.copy(), fp)
+
+    def to_record(self) -> dict:
+        """JSON-ready dict (``scene_stats.json``'s ``ground``)."""
+        return {"plane": self.plane.tolist(), "basis": self.basis.tolist(), "footprint": self.footprint.tolist()}
+
+    @classmethod
+    def from_record(cls, rec: dict) -> "GroundPlane":
+        return cls(np.asarray(rec["plane"], np.float64).reshape(4), np.asarray(rec["basis"], np.float64).reshape(2, 3),
+                   np.asarray(rec["footprint"], np.float64).reshape(-1, 3))
+
+
+def ground_plane(points: np.ndarray, normal: np.ndarray, offset: float, tol: float) -> Optional[GroundPlane]:
+    """The :class:`GroundPlane` of a plane fitted to a scene's SfM points, if it is one.
+
+    Parameters
+    ----------
+    points : (N, 3) the SfM points (world frame, SfM units) the plane was fitted to.
+    normal, offset : the plane ``normal . X + offset = 0``, normal pointing up.
+    tol : the plane fit's inlier distance (SfM units).
+
+    Returns
+    -------
+    :class:`GroundPlane`, or None when more than :data:`GROUND_MAX_BELOW` of the points
+    lie more than ``tol`` below the plane (it does not bound the scene from below) or the
+    points span no area in it.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    X = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    offset = float(offset) / float(np.linalg.norm(normal))
+    if len(X) < 3 or np.mean(X @ n + offset < -tol) > GROUND_MAX_BELOW:
+        return None
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    basis = np.stack([e1, np.cross(n, e1)])
+    uv = X @ basis.T
+    if len(uv) < 3:
+        return None
+    # the hull of all but the 1% of points farthest from the median: an outlier point far
+    # out would otherwise stretch the footprint
+    dist = np.linalg.norm(uv - np.median(uv, axis=0), axis=1)
+    try:
+        hull = ConvexHull(uv[dist <= np.percentile(dist, 99)])
+    except (QhullError, ValueError):
+        return None
+    return GroundPlane(np.r_[n, float(offset)], basis, np.asarray(hull.equations, np.float64))
+
+
+def facing_up(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, up: np.ndarray,
+              step: int = 2, mask: Optional[np.ndarray] = None) -> np.ndarray:
+    """(H, W) float64 |cos| of the angle between a depth map's surface normal and ``up``.
+
+    The normal comes from the back-projected points ``step`` pixels away on either side
+    (camera frame, compared with ``up`` rotated into it); 0 where one of those five pixels
+    has no depth, at the border, and outside ``mask``.
+
+    Parameters
+    ----------
+    depth : (H, W) camera z, 0 = none; K (3, 3), cam_from_world (3, 4): the camera.
+    up : (3,) world up vector.
+    mask : (H, W) bool, the pixels wanted (None: all).
+    """
+    H, W = depth.shape
+    out = np.zeros((H, W), np.float64)
+    inner = np.zeros((H, W), bool)
+    inner[step:H - step, step:W - step] = True
+    ys, xs = np.nonzero(inner & (depth > 0) & (True if mask is None else mask))
+    if not len(ys):
+        return out
+    z = depth.astype(np.float64)
+
+    def point(y, x):
+        d = z[y, x]
+        return np.stack([(x + 0.5 - K[0, 2]) / K[0, 0] * d, (y + 0.5 - K[1, 2]) / K[1, 1] * d, d], 1), d > 0
+
+    (left, a), (right, b) = point(ys, xs - step), point(ys, xs + step)
+    (top, c), (bottom, e) = point(ys - step, xs), point(ys + step, xs)
+    n = np.cross(right - left, bottom - top)
+    up_c = np.asarray(cam_from_world, np.float64)[:, :3] @ np.asarray(up, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.abs(n @ up_c) / (np.linalg.norm(n, axis=1) * np.linalg.norm(up_c))
+    ok = a & b & c & e & np.isfinite(cos)
+    out[ys[ok], xs[ok]] = cos[ok]
+    return out
+
+
+def ground_fill(depth: np.ndarray, candidates: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                ground: GroundPlane) -> np.ndarray:
+    """(H, W) float32 camera z where each candidate pixel's ray meets the ground, 0 elsewhere.
+
+    A candidate gets the ground's depth where its own ``depth`` lies more than
+    :data:`GROUND_FILL_GAP` in front of the ground (it floats above it) and the ground
+    point lies inside the footprint.
+
+    Parameters
+    ----------
+    depth : (H, W) the view's depth (output units); candidates : (H, W) bool.
+    K, cam_from_world : the view's camera (output units); ground : in the same units.
+    """
+    out = np.zeros(depth.shape, np.float32)
+    ys, xs = np.nonzero(candidates & (depth > 0))
+    if not len(ys):
+        return out
+    T = np.asarray(cam_from_world, np.float64)
+    R, t = T[:, :3], T[:, 3]
+    rays = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0], (ys + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(xs))], 1)
+    n_c = R @ ground.plane[:3]  # the plane in the camera frame: n_c . X_c + c_c = 0
+    c_c = ground.plane[3] - n_c @ t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -c_c / (rays @ n_c)
+    ok = np.isfinite(z) & (z > 0) & (depth[ys, xs] < z * (1.0 - GROUND_FILL_GAP))
+    uv = ((rays[ok] * z[ok, None] - t) @ R) @ ground.basis.T  # world = R^T (X_c - t)
+    inside = np.all(uv @ ground.footprint[:, :2].T + ground.footprint[:, 2] <= 0, axis=1)
+    idx = np.flatnonzero(ok)[inside]
+    out[ys[idx], xs[idx]] = z[idx]
+    return out
 
 
 def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, neighbours: list, rule: FilterRule,
-               *, score: Optional[np.ndarray] = None, angle_centers: Optional[np.ndarray] = None) -> ViewCheck:
+               *, score: Optional[np.ndarray] = None, angle_centers: Optional[np.ndarray] = None,
+               ground: Optional[GroundPlane] = None) -> ViewCheck:
     """Geometric checks of one view's depth and its confidence map.
 
     Parameters
@@ -909,6 +1078,7 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
     rule : :class:`FilterRule`.
     score : (H, W) photometric score in [0, 1] from the multi-view stage, or None.
     angle_centers : (N, 3) centres of the covisible views for the triangulation angle.
+    ground : the scene's ground (output units) for ``rule.ground_fill``, or None.
 
     Returns
     -------
@@ -944,7 +1114,23 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
         stats["single_view_twice"] = float(mask.sum() / n)
         if mask.any():
             twice = np.where(mask, depth, 0).astype(np.float32)
-    return ViewCheck(fused, confidence, stats, twice)
+    fill = None
+    if rule.ground_fill and ground is not None and score is not None and neighbours:
+        # a filtered pixel the photos do not confirm, on a gently sloping surface floating
+        # above the ground: between objects, interpolation bridges a floor that few views
+        # see. Its ray meets the ground behind it; that point is integrated twice (in its
+        # own blocks) unless a neighbour sees through it
+        cand = has & ~keep & (photometric < rule.ground_fill_score)
+        cand &= facing_up(depth, K, cam_from_world, ground.plane[:3], mask=cand) >= GROUND_FILL_MIN_COS
+        fill = ground_fill(depth, cand, K, cam_from_world, ground)
+        if fill.any():
+            s2, v2, _ = geometric_consistency(fill, K, cam_from_world, neighbours, rel_tol=rule.consistency_tol,
+                                              free_tol=rule.free_space_tol)
+            fill[v2.astype(np.int16) > s2.astype(np.int16)] = 0
+        stats["ground_fill"] = float(np.count_nonzero(fill) / n)
+        if not fill.any():
+            fill = None
+    return ViewCheck(fused, confidence, stats, twice, fill)
 
 
 def confidence_png(confidence: np.ndarray) -> np.ndarray:
@@ -1027,7 +1213,8 @@ def prune_blocks(view_blocks: list, weight_threshold: float) -> tuple[list, np.n
     Parameters
     ----------
     view_blocks : per integrated view, a tuple of (N, 3) int32 block coordinates (or None),
-        one per integration of the view (depth, and the single-view depth integrated twice).
+        one per integration of the view (:data:`INTEGRATIONS`: depth, the single-view
+        depth, the ground fill twice).
     weight_threshold : the extraction's threshold (a surface needs a weight above it).
 
     Returns
@@ -1288,10 +1475,16 @@ def assemble_in_memory(parts: list):
     return mesh
 
 
+#: the integrations of a view, as scratch-map suffixes: its checked depth, the single-view
+#: depth (a second time) and the ground fill (twice)
+INTEGRATIONS = ("", ".twice", ".fill", ".fill")
+
+
 @dataclass
 class TileTask:
     """One tile of the fusion's second pass: its index (in tiles), the views that reach it
-    as ``(index, K, cam_from_world, blocks, twice blocks)`` with the blocks already
+    as ``(index, K, cam_from_world, *blocks)``, one block array (or None) per entry of
+    :data:`INTEGRATIONS`, with the blocks already
     limited to the tile, and what to return: ``mode`` "mesh" (one grid:
     the whole mesh), "part" (a :class:`TilePart`) or "points" (a TilePart without faces),
     and the block count of the largest tile (``grid_blocks``), the size of the grid that a
@@ -1380,13 +1573,14 @@ def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray]
     at = _vertex_blocks(vertices / (params.voxel_size * params.block_resolution), keys)
 
     def views():
-        for (i, K, T, _, _), own_keys in zip(task.views, view_keys):
+        for (i, K, T, *_), own_keys in zip(task.views, view_keys):
             colour = ctx.scratch.get(f"{i}.color") if ctx.scratch.has(f"{i}.color") else None
             if colour is None:
                 continue
             depth = ctx.scratch.get(f"{i}")
-            if ctx.scratch.has(f"{i}.twice"):
-                depth = np.where(depth > 0, depth, ctx.scratch.get(f"{i}.twice"))
+            for extra in (".twice", ".fill"):
+                if ctx.scratch.has(f"{i}{extra}"):
+                    depth = np.where(depth > 0, depth, ctx.scratch.get(f"{i}{extra}"))
             member = np.zeros(len(keys), bool)
             member[np.searchsorted(keys, own_keys)] = True
             yield depth, colour, K, T, member
@@ -1403,8 +1597,8 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     view_keys = _view_block_keys(task)
     keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
     tsdf = ctx.empty_grid(len(keys), task.grid_blocks, task.call_blocks)
-    for i, K, T, blocks, twice_blocks in task.views:
-        for suffix, b in (("", blocks), (".twice", twice_blocks)):
+    for i, K, T, *per_integration in task.views:
+        for suffix, b in zip(INTEGRATIONS, per_integration):
             if b is not None and len(b):
                 tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), K, T, b)
     t1 = time.perf_counter()
@@ -1430,7 +1624,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                progress: bool = True, tile_voxels: int = 0, max_blocks: int = ONE_GRID_MAX_BLOCKS,
                scratch_dir: Optional[Path] = None,
                tile_sink: Optional[TileAssembler] = None, with_faces: bool = True,
-               workers: int = 1, client=None) -> FusionOutcome:
+               workers: int = 1, client=None, ground: Optional[GroundPlane] = None) -> FusionOutcome:
     """Geometric checks, confidence and TSDF fusion of a set of depth maps, in view order.
 
     Two passes: the first checks every view against its neighbours and records the TSDF
@@ -1472,6 +1666,8 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     client : a ``distributed.Client``: with tiles, each tile is a Dask task
         (``scratch_dir`` must then be on storage its workers see). The result is the
         same as here.
+    ground : the scene's ground (output units, shifted like the poses) for
+        ``rule.ground_fill``, or None.
 
     Returns
     -------
@@ -1487,7 +1683,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
     stats = {}
     scratch = _Scratch(scratch_dir)
     probe = TSDFFusion(params, device=device, block_count=1)
-    view_blocks: list[tuple[np.ndarray, Optional[np.ndarray]]] = []
+    view_blocks: list[tuple[Optional[np.ndarray], ...]] = []
     try:
         # one thread reads the next view's colour and one writes the finished maps, while this
         # one checks: decoding, PNG encoding and file writes overlap the checks
@@ -1499,6 +1695,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                 write_confidence(name, checked.confidence)
             scratch.put(f"{i}", checked.depth)
             scratch.put(f"{i}.twice", checked.twice)
+            scratch.put(f"{i}.fill", checked.fill)
             scratch.put(f"{i}.color", colour)
 
         try:
@@ -1513,15 +1710,20 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                       for n in neighbours.get(view.name, []) if n in by_name]
                 checked = check_view(depth, view.K, view.cam_from_world, nb, rule,
                                      score=load_score(view.name) if load_score else None,
-                                     angle_centers=(angle_centers or {}).get(view.name))
+                                     angle_centers=(angle_centers or {}).get(view.name), ground=ground)
                 stats[view.name] = checked.stats
                 t_check += time.perf_counter() - t1
                 while len(writes) >= 2:  # bounds the maps held for writing
                     writes.popleft().result()
                 writes.append(io_threads.submit(store, i, view.name, checked, colour_now.result()))
+                fill_blocks = (None if checked.fill is None else
+                               probe.block_coordinates(checked.fill, view.K, view.cam_from_world))
+                # one entry per integration (INTEGRATIONS): the ground fill is integrated twice,
+                # in its own blocks only, so that it does not carve what stands on the ground
                 view_blocks.append((probe.block_coordinates(checked.depth, view.K, view.cam_from_world),
                                     None if checked.twice is None else
-                                    probe.block_coordinates(checked.twice, view.K, view.cam_from_world)))
+                                    probe.block_coordinates(checked.twice, view.K, view.cam_from_world),
+                                    fill_blocks, fill_blocks))
             while writes:
                 writes.popleft().result()
         finally:
@@ -1557,7 +1759,7 @@ def fuse_views(views: list[FusionView], params: FusionParams, *, load_depth: Cal
                         if blocks is not None and tiled:
                             blocks = blocks[_in_tile(blocks, tile, tile_blocks, TILE_MARGIN_BLOCKS)]
                         kept.append(blocks)
-                    entries.append((i, views[i].K, views[i].cam_from_world, kept[0], kept[1]))
+                    entries.append((i, views[i].K, views[i].cam_from_world, *kept))
                 yield True, TileTask(tile=tile, tile_blocks=tile_blocks, views=entries, mode=mode,
                                      grid_blocks=grid_blocks, call_blocks=call_blocks)
 

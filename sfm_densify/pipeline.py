@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -43,7 +44,7 @@ from .export import PlyStreamWriter
 from .align import global_align, lwlr_align, poisson_align
 from .config import DensifyConfig, DepthConfig
 from .errors import ConfigError, DensifyError, EmptyResultError, SceneError, SfmDensifyError, StageOutputError
-from .fusion import (FilterRule, FusionView, TileAssembler, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
+from .fusion import (FilterRule, FusionView, GroundPlane, TileAssembler, clean_mesh, confidence_png, fusion_origin, shift_geometry, shift_pose, fuse_views, fusion_params_from_depths,
                      fusion_params_from_stats)
 from .geometry import sample_at
 from .metrics import depth_metrics
@@ -603,7 +604,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
     cam_up = (world_up([v.cam_from_world for v, _, _ in all_entries if v is not None])
               if dcfg.sky_mask or want_planes else None)
     up = cam_up if dcfg.sky_mask else None
-    planes = _scene_planes(tracks, held, stats["median_depth"], dcfg.mv_scene_planes, cam_up) if want_planes else None
+    planes, ground = (_scene_planes(tracks, held, stats["median_depth"], dcfg.mv_scene_planes, cam_up)
+                      if want_planes else (None, None))
     planes_digest = None if planes is None else _digest(np.round(planes.planes, 9), planes.heights, planes.up)
     records: dict[str, ViewRecord] = {}
     resumed: set[str] = set()
@@ -712,6 +714,8 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         "units": dcfg.units, "scale": scale, "sfm_depth_statistics": stats,
         "sfm_depth_statistics_units": "SfM units",
         "neighbours": {ids[i]: [[ids[j], n] for j, n in nb] for i, nb in neighbours.items()},
+        # SfM units, world frame: for fusion's ground fill (--ground-fill)
+        **({"ground": ground.to_record()} if ground is not None else {}),
     })
     totals = depth_totals(records, resumed, time.perf_counter() - t_start)
     if dcfg.sky_mask:
@@ -841,16 +845,35 @@ PLANE_MAX_POINTS = 20000
 def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes: int, up=None):
     """:class:`~sfm_densify.multiview.ScenePlanes` (world, SfM units) of the points not
     withheld, preferring those seen by 3 or more images (better triangulated) when there
-    are enough of them; ``up``: the cameras' up axis or None."""
+    are enough of them; ``up``: the cameras' up axis or None. Also returns the scene's
+    :class:`~sfm_densify.fusion.GroundPlane` (SfM units; None without a ground plane)."""
+    from .fusion import ground_plane
     from .multiview import PLANE_TOL, scene_planes
 
     keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held)))
     long = keep & (np.diff(tracks.point_start) >= 3)
     X = tracks.xyz[long if long.sum() >= 200 else keep]
     X = X[:: max(1, int(np.ceil(len(X) / PLANE_MAX_POINTS)))]
-    planes = scene_planes(X, PLANE_TOL * float(median_depth), max_planes=max_planes, up=up)
+    tol = PLANE_TOL * float(median_depth)
+    planes = scene_planes(X, tol, max_planes=max_planes, up=up)
     logger.info("multi-view stage: %d scene plane(s) from %d SfM points", len(planes), len(X))
-    return planes
+    ground = None
+    if up is not None and len(planes):
+        # the ground: of the planes within 25 degrees of the cameras' up, the one with the
+        # fewest SfM points below it (the first such plane can be a table or a box top)
+        up = np.asarray(up, np.float64) / np.linalg.norm(up)
+        best = None
+        for row in planes.planes:
+            cos = float(row[:3] @ up)
+            if abs(cos) < math.cos(math.radians(25)):
+                continue
+            n, c = row[:3] * np.sign(cos), float(row[3]) * np.sign(cos)
+            below = float(np.mean(X @ n + c < -tol))
+            if best is None or below < best[0]:
+                best = (below, n, c)
+        if best is not None:
+            ground = ground_plane(X, best[1], best[2], tol)
+    return planes, ground
 
 
 def multiview_params(d: DepthConfig) -> MultiViewParams:
@@ -1095,7 +1118,18 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
     rule = FilterRule(min_support=fcfg.min_support, consistency_tol=fcfg.consistency_tol,
                       visibility=fcfg.visibility_filter, free_space_tol=fcfg.free_space_tol,
                       min_triangulation_deg=fcfg.min_triangulation_deg, single_view_twice=fcfg.single_view_twice,
-                      single_view_score=fcfg.single_view_score)
+                      single_view_score=fcfg.single_view_score, ground_fill=fcfg.ground_fill,
+                      ground_fill_score=fcfg.ground_fill_score)
+    ground = None
+    if fcfg.ground_fill and stats_file and stats_file.get("ground"):
+        try:
+            ground = GroundPlane.from_record(stats_file["ground"]).scaled(float(stats_file["scale"])).shifted(origin)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DensifyError(f"{ws / SCENE_STATS_FILE}: malformed ground record ({exc}); run the depth "
+                               "stage again") from exc
+    elif fcfg.ground_fill:
+        logger.info("fusion: no ground plane in %s (the depth stage finds one with the multi-view stage's "
+                    "scene planes): no ground fill", SCENE_STATS_FILE)
     # a tiled run streams its surface to fused.ply and mesh.ply instead of holding it
     writer = PlyStreamWriter(ws / "fused.ply", (ws / "mesh.ply") if fcfg.mesh else None, origin=origin,
                              double=bool(np.any(origin)))
@@ -1109,7 +1143,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
                              load_score=load_score, angle_centers=angle_centers, write_confidence=write_confidence,
                              device=cfg.device, progress=progress, tile_voxels=fcfg.tile_size,
                              scratch_dir=scratch, tile_sink=assembler, with_faces=fcfg.mesh, workers=cfg.workers,
-                             client=client)
+                             client=client, ground=ground)
     except BaseException:
         writer.discard()
         raise

@@ -12,7 +12,7 @@ Layout of ``OUT``
   pixel's depth.
 * ``cameras.json``: per output view its undistorted K, pose (output units) and original
   camera; ``sparse/``: the same as a COLMAP binary model (PINHOLE cameras, no points).
-* ``scene_stats.json``: the SfM depth statistics and each view's covisible neighbours.
+* ``scene_stats.json``: the SfM depth statistics, each view's covisible neighbours and the ground plane.
 * ``views.jsonl``, ``report.json``, ``run.json``: see :mod:`sfm_densify.report`.
 * ``fused.ply``, ``mesh.ply``: the fused point cloud and mesh.
 * ``.sfm-densify/``: this tool's bookkeeping: ``lock`` (the run holding the folder),

@@ -90,3 +90,26 @@ def test_example_writes_a_preview_with_an_error_column(tiny_example):
     expect = _fit(error_colormap(err), 180).astype(float)
     assert np.mean(np.abs(error_tile - expect)) < 12  # JPEG-level differences only
     assert metrics["rows"]
+
+
+def test_the_ground_plane_for_fusions_ground_fill_is_the_scenes_floor(densified, evaluator, tiny_example):
+    """scene_stats.json's ground (SfM units), mapped to the GT frame by the Sim3, is the
+    generator's floor z = 0 with its normal up (+z), not the box top that scene_planes
+    finds first; the footprint holds the SfM points and not a point far outside. The
+    default preset's fusion reports the share it filled per view."""
+    from sfm_densify.fusion import GroundPlane
+
+    out = densified.out_dir
+    g = GroundPlane.from_record(json.loads((out / "scene_stats.json").read_text())["ground"])
+    sim3 = evaluator.sim3
+    n_gt = sim3.R @ g.plane[:3]
+    c_gt = g.plane[3] * sim3.scale - n_gt @ sim3.t
+    assert np.degrees(np.arccos(np.clip(n_gt[2], -1, 1))) < 2.0
+    assert abs(c_gt) < 0.02  # metres: the plane z = -c_gt
+    X = np.array([p.xyz for p in tiny_example.load_reconstruction().points3D.values()])
+    inside = np.all((X @ g.basis.T) @ g.footprint[:, :2].T + g.footprint[:, 2] <= 1e-9, axis=1)
+    assert inside.mean() > 0.97  # the hull of all but the outermost 1% of the SfM points
+    far = X.mean(axis=0) + 10 * np.ptp(X, axis=0).max() * g.basis[0]
+    assert np.any((far @ g.basis.T) @ g.footprint[:, :2].T + g.footprint[:, 2] > 0)
+    per_view = json.loads((out / "report.json").read_text())["fusion"]["per_view"]
+    assert all("ground_fill" in v for v in per_view.values())
