@@ -372,7 +372,8 @@ class FusionConfig(_Section):
         0.5, "Photometric score (windowed NCC against the source views, 0-1) a pixel needs for "
              "--single-view-twice.", unit="NCC", minimum=0.0, maximum=1.0)
     ground_fill: bool = option(
-        False, "Ground fill: a pixel that fusion filters out, whose photometric score is under "
+        False, "Ground fill: a pixel that fusion filters out because its neighbours see through it, whose "
+               "photometric score is under "
                "--ground-fill-score, whose depth map surface slopes less than about 45 degrees and whose "
                "depth lies more than 5% in front of the scene's ground plane (a surface interpolated across "
                "objects, floating above a floor few views see) has the ground's depth along its ray "

@@ -954,8 +954,19 @@ class GroundPlane:
 
     @classmethod
     def from_record(cls, rec: dict) -> "GroundPlane":
-        return cls(np.asarray(rec["plane"], np.float64).reshape(4), np.asarray(rec["basis"], np.float64).reshape(2, 3),
-                   np.asarray(rec["footprint"], np.float64).reshape(-1, 3))
+        """The ground of a :meth:`to_record` dict. Raises ValueError (KeyError, TypeError)
+        on a record that is not one: non-finite values, a normal not of unit length, or a
+        footprint of fewer than 3 sides (an empty one would bound nothing)."""
+        plane = np.asarray(rec["plane"], np.float64).reshape(4)
+        basis = np.asarray(rec["basis"], np.float64).reshape(2, 3)
+        footprint = np.asarray(rec["footprint"], np.float64).reshape(-1, 3)
+        if not (np.all(np.isfinite(plane)) and np.all(np.isfinite(basis)) and np.all(np.isfinite(footprint))):
+            raise ValueError("non-finite values")
+        if abs(np.linalg.norm(plane[:3]) - 1.0) > 1e-6:
+            raise ValueError(f"the plane's normal has length {np.linalg.norm(plane[:3]):.6g}, not 1")
+        if len(footprint) < 3:
+            raise ValueError(f"a footprint of {len(footprint)} sides")
+        return cls(plane, basis, footprint)
 
 
 def ground_plane(points: np.ndarray, normal: np.ndarray, offset: float, tol: float) -> Optional[GroundPlane]:
@@ -1115,12 +1126,16 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
         if mask.any():
             twice = np.where(mask, depth, 0).astype(np.float32)
     fill = None
+    if rule.ground_fill:
+        stats["ground_fill"] = 0.0
     if rule.ground_fill and ground is not None and score is not None and neighbours:
-        # a filtered pixel the photos do not confirm, on a gently sloping surface floating
-        # above the ground: between objects, interpolation bridges a floor that few views
-        # see. Its ray meets the ground behind it; that point is integrated twice (in its
-        # own blocks) unless a neighbour sees through it
-        cand = has & ~keep & (photometric < rule.ground_fill_score)
+        # a pixel the photos do not confirm and the neighbours see through, on a gently
+        # sloping surface floating above the ground: between objects, interpolation
+        # bridges a floor that few views see. Its ray meets the ground behind it; that
+        # point is integrated twice (in its own blocks) unless a neighbour sees through it.
+        # Pixels dropped for want of support or angle alone are left out: a real level
+        # surface (a table, a box top) must not get a floor inside it
+        cand = has & ~keep & (vio.astype(np.int16) > sup.astype(np.int16)) & (photometric < rule.ground_fill_score)
         cand &= facing_up(depth, K, cam_from_world, ground.plane[:3], mask=cand) >= GROUND_FILL_MIN_COS
         fill = ground_fill(depth, cand, K, cam_from_world, ground)
         if fill.any():

@@ -714,8 +714,9 @@ def _depth_stage(cfg: DensifyConfig, rec, rec_input: dict, image_dir: Path, ws: 
         "units": dcfg.units, "scale": scale, "sfm_depth_statistics": stats,
         "sfm_depth_statistics_units": "SfM units",
         "neighbours": {ids[i]: [[ids[j], n] for j, n in nb] for i, nb in neighbours.items()},
-        # SfM units, world frame: for fusion's ground fill (--ground-fill)
-        **({"ground": ground.to_record()} if ground is not None else {}),
+        # SfM units, world frame: for fusion's ground fill (--ground-fill); None: no plane
+        # bounds the scene from below (or no scene planes: the fast preset)
+        "ground": None if ground is None else ground.to_record(),
     })
     totals = depth_totals(records, resumed, time.perf_counter() - t_start)
     if dcfg.sky_mask:
@@ -1121,15 +1122,16 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
                       single_view_score=fcfg.single_view_score, ground_fill=fcfg.ground_fill,
                       ground_fill_score=fcfg.ground_fill_score)
     ground = None
-    if fcfg.ground_fill and stats_file and stats_file.get("ground"):
+    if fcfg.ground_fill and stats_file and stats_file.get("ground") is not None:
         try:
             ground = GroundPlane.from_record(stats_file["ground"]).scaled(float(stats_file["scale"])).shifted(origin)
         except (KeyError, TypeError, ValueError) as exc:
             raise DensifyError(f"{ws / SCENE_STATS_FILE}: malformed ground record ({exc}); run the depth "
                                "stage again") from exc
-    elif fcfg.ground_fill:
-        logger.info("fusion: no ground plane in %s (the depth stage finds one with the multi-view stage's "
-                    "scene planes): no ground fill", SCENE_STATS_FILE)
+    elif fcfg.ground_fill and stats_file and "ground" not in stats_file:
+        # written before the ground was recorded: the depth stage adds it (resuming every view)
+        logger.warning("%s: no ground record (written by an earlier version): no ground fill; run the depth "
+                       "stage again (finished views are resumed) to add it", ws / SCENE_STATS_FILE)
     # a tiled run streams its surface to fused.ply and mesh.ply instead of holding it
     writer = PlyStreamWriter(ws / "fused.ply", (ws / "mesh.ply") if fcfg.mesh else None, origin=origin,
                              double=bool(np.any(origin)))
@@ -1163,6 +1165,7 @@ def _fuse_stage(cfg: DensifyConfig, ws: Workspace, image_dir, progress: bool, cl
             "params_from": source, "units": units or "units of the depth maps",
             "origin": origin.tolist(),
             "consistency_views": k, "rule": asdict(rule),
+            "ground": None if ground is None else stats_file["ground"],  # SfM units
             "mesh": fcfg.mesh, "views": len(names), "fused_points": outcome.fused_points, "tiles": outcome.tiles,
             "blocks": outcome.blocks, "pruned_blocks": outcome.pruned_blocks,
             "points_streamed": streamed,

@@ -149,3 +149,113 @@ def test_the_ground_scaled_shifted_and_read_back_meets_the_rays_at_the_same_poin
     assert (ref > 0).sum() > 5000
     np.testing.assert_array_equal(out > 0, ref > 0)
     np.testing.assert_allclose(out[ref > 0], ref[ref > 0] * s, rtol=1e-5)
+
+
+def test_with_a_rotated_camera_the_fill_lies_on_the_plane_and_faces_up():
+    """A camera looking down at the ground at 40 degrees, turned about its axis: every
+    filled point lies on the plane, at the depth where its ray meets it."""
+    from scipy.spatial.transform import Rotation
+
+    g = _ground(half_x=30.0, half_y=30.0)
+    R = Rotation.from_euler("xyz", [40.0, 10.0, 25.0], degrees=True).as_matrix()
+    centre = np.array([0.3, -0.2, 0.0])
+    T = np.hstack([R, (-R @ centre)[:, None]])  # cam_from_world
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    h, w = 240, 320
+    ys, xs = np.mgrid[0:h, 0:w]
+    rays_c = np.stack([(xs + 0.5 - 160) / 300.0, (ys + 0.5 - 120) / 300.0, np.ones((h, w))], -1)
+    rays_w = rays_c @ R  # R^T ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hit = (GROUND_Z - centre[2]) / rays_w[..., 2]  # world: C + t ray_w on z = 5
+    truth = np.where(np.isfinite(t_hit) & (t_hit > 0), t_hit, 0)  # camera z = t (ray z = 1)
+    assert (truth > 0).mean() > 0.3
+    depth = (truth * 0.7).astype(np.float32)
+    fill = ground_fill(depth, np.ones((h, w), bool), K, T, g)
+    on = fill > 0
+    assert on.sum() > 0.3 * h * w
+    np.testing.assert_allclose(fill[on], truth[on], rtol=1e-5)
+    X = centre + fill[on][:, None] * rays_w[on]
+    np.testing.assert_allclose(X[:, 2], GROUND_Z, atol=1e-4)
+    cos = facing_up(truth.astype(np.float32), K, T, g.plane[:3])
+    inner = np.zeros((h, w), bool)
+    inner[5:-5, 5:-5] = True
+    assert np.all(cos[inner & (truth > 0)] > 0.999)
+
+
+def test_kept_pixels_and_pixels_dropped_for_want_of_support_are_not_filled():
+    """Only pixels the neighbours see through are bridges: a floating patch that the
+    neighbours cannot refute (they see something in front of it) is kept and not filled,
+    and with --min-support 1 it is dropped, yet still not filled (a table top the photos
+    cannot confirm must not get a floor inside it)."""
+    views = _views()
+    a, others = views[1], [views[0], views[2]]
+    g = _ground()
+    depth = a.depth.copy()
+    patch = np.zeros(depth.shape, bool)
+    patch[100:140, 140:180] = True
+    depth[patch] *= np.float32(0.8)
+    low = np.full(depth.shape, 0.2, np.float32)
+    in_front = [(v.depth * np.float32(0.5), v.K, v.cam_from_world) for v in others]
+    kept = check_view(depth, a.K, a.cam_from_world, in_front, FilterRule(visibility=True, ground_fill=True),
+                      score=low, ground=g)
+    assert kept.depth[patch].all() and (kept.fill is None or not kept.fill.any())
+    unsupported = check_view(depth, a.K, a.cam_from_world, in_front,
+                             FilterRule(min_support=1, visibility=True, ground_fill=True), score=low, ground=g)
+    assert not unsupported.depth[patch].any() and (unsupported.fill is None or not unsupported.fill.any())
+    assert unsupported.stats["ground_fill"] == 0.0
+
+
+def test_the_fill_brings_a_floor_only_one_view_sees_into_the_cloud_tiled_or_not(tmp_path):
+    """View 0 alone holds the floor under view 1's floating patch (view 2 has no depth
+    there), so its single integration stays under weight threshold 1; view 1's patch is
+    seen through by view 0 and filtered. With the fill, the floor is there, at z = 5, and
+    a tiled fusion with a scratch folder gives the same points."""
+    from sfm_densify.fusion import FusionParams, FusionView, fuse_views
+
+    views = _views()
+    g = _ground()
+    depths = {}
+    for k, v in enumerate(views):
+        d = v.depth.copy()
+        if k == 1:
+            d[100:140, 140:180] *= np.float32(0.8)
+        if k == 2:
+            d[80:160, 100:220] = 0
+        depths[str(k)] = d
+    fv = [FusionView(str(k), v.K, v.cam_from_world) for k, v in enumerate(views)]
+    neighbours = {"0": ["1", "2"], "1": ["0", "2"], "2": ["0", "1"]}
+    params = FusionParams(voxel_size=0.02, depth_max=20.0, weight_threshold=1.0)
+    low = np.full(views[0].depth.shape, 0.2, np.float32)
+
+    def fuse(fill, **kw):
+        out = fuse_views(fv, params, load_depth=lambda n: depths[n], load_color=lambda n: None,
+                         neighbours=neighbours, rule=FilterRule(visibility=True, free_space_tol=0.02, ground_fill=fill),
+                         load_score=lambda n: low, device="cpu", progress=False, ground=g if fill else None, **kw)
+        return np.asarray(out.point_cloud.points), out
+
+    # the floor under the patch: world x, y within +-0.3 of the origin (view 1 is at it)
+    def under_patch(p):
+        return (np.abs(p[:, 0]) < 0.25) & (np.abs(p[:, 1]) < 0.25)
+
+    without, _ = fuse(False)
+    with_fill, out = fuse(True)
+    assert under_patch(without).sum() < 50
+    assert under_patch(with_fill).sum() > 500
+    np.testing.assert_allclose(with_fill[under_patch(with_fill), 2], GROUND_Z, atol=0.02)
+    assert out.view_stats["1"]["ground_fill"] > 0.01 and out.view_stats["0"]["ground_fill"] == 0.0
+    tiled, out_t = fuse(True, tile_voxels=32, scratch_dir=tmp_path / "scratch")
+    assert out_t.tiles > 1
+    a = np.unique(np.round(with_fill, 5), axis=0)
+    b = np.unique(np.round(tiled, 5), axis=0)
+    assert a.shape == b.shape and np.allclose(a, b, atol=1e-5)
+
+
+def test_a_ground_record_that_bounds_nothing_is_refused():
+    import pytest
+
+    rec = _ground().to_record()
+    assert GroundPlane.from_record(rec).footprint.shape[0] >= 3
+    for bad, match in (({"footprint": []}, "footprint of 0 sides"), ({"plane": [0, 0, -2.0, 5.0]}, "length 2"),
+                       ({"plane": [0, 0, float("nan"), 5.0]}, "non-finite")):
+        with pytest.raises(ValueError, match=match):
+            GroundPlane.from_record({**rec, **bad})
