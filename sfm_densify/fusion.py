@@ -876,6 +876,9 @@ class FilterRule:
         through (occluded there, or outside its image), with a photometric score of at least
         ``single_view_score``, are integrated twice, so that a surface that only this view's
         depth map holds survives a weight threshold of 1.
+    ground_fill : pixels filtered because neighbours see through them, with a score under
+        ``ground_fill_score``, get the ground's depth along their ray instead
+        (:func:`ground_fill`; needs a :class:`GroundPlane` and the scores).
     """
 
     min_support: int = 0
