@@ -1109,8 +1109,9 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
         sup = vio = chk = np.zeros(depth.shape, np.uint8)
     if rule.min_support > 0 and neighbours:
         keep &= sup >= rule.min_support
+    seen_through = vio.astype(np.int16) > sup.astype(np.int16)
     if rule.visibility:
-        keep &= ~(vio.astype(np.int16) > sup.astype(np.int16))
+        keep &= ~seen_through
     if rule.min_triangulation_deg > 0 and angle_centers is not None and len(angle_centers):
         keep &= triangulation_angle(depth, K, cam_from_world, angle_centers) >= rule.min_triangulation_deg
     photometric = np.zeros(depth.shape, np.float32) if score is None else np.asarray(score, np.float32)
@@ -1138,7 +1139,7 @@ def check_view(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, nei
         # point is integrated twice (in its own blocks) unless a neighbour sees through it.
         # Pixels dropped for want of support or angle alone are left out: a real level
         # surface (a table, a box top) must not get a floor inside it
-        cand = has & ~keep & (vio.astype(np.int16) > sup.astype(np.int16)) & (photometric < rule.ground_fill_score)
+        cand = has & ~keep & seen_through & (photometric < rule.ground_fill_score)
         cand &= facing_up(depth, K, cam_from_world, ground.plane[:3], mask=cand) >= GROUND_FILL_MIN_COS
         fill = ground_fill(depth, cand, K, cam_from_world, ground)
         if fill.any():
@@ -1596,7 +1597,7 @@ def _tile_colours(ctx: _TileContext, task: TileTask, view_keys: list[np.ndarray]
             if colour is None:
                 continue
             depth = ctx.scratch.get(f"{i}")
-            for extra in (".twice", ".fill"):
+            for extra in dict.fromkeys(INTEGRATIONS[1:]):  # the maps besides the checked depth
                 if ctx.scratch.has(f"{i}{extra}"):
                     depth = np.where(depth > 0, depth, ctx.scratch.get(f"{i}{extra}"))
             member = np.zeros(len(keys), bool)
@@ -1616,9 +1617,12 @@ def fuse_tile(ctx: _TileContext, task: TileTask):
     keys = np.unique(np.concatenate(view_keys)) if view_keys else np.zeros(0, np.int64)
     tsdf = ctx.empty_grid(len(keys), task.grid_blocks, task.call_blocks)
     for i, K, T, *per_integration in task.views:
+        maps = {}  # the fill is integrated twice: read once
         for suffix, b in zip(INTEGRATIONS, per_integration):
             if b is not None and len(b):
-                tsdf.integrate(ctx.scratch.get(f"{i}{suffix}"), K, T, b)
+                if suffix not in maps:
+                    maps[suffix] = ctx.scratch.get(f"{i}{suffix}")
+                tsdf.integrate(maps[suffix], K, T, b)
     t1 = time.perf_counter()
     coloured = any(ctx.scratch.has(f"{e[0]}.color") for e in task.views)
     mesh = tsdf.mesh_arrays(colorize=functools.partial(_tile_colours, ctx, task, view_keys, keys) if coloured

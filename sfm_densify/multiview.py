@@ -1539,7 +1539,7 @@ def scene_planes(points: np.ndarray, tol: float, *, max_planes: int = 8, min_inl
         # the cameras' mean up tilts with their pitch (2 m over a 40 m street at 3
         # degrees): the first plane within 25 degrees of it (a floor, the ground) gives it
         for pl in planes:
-            if abs(pl[:3] @ up) > math.cos(math.radians(25)):
+            if abs(pl[:3] @ up) > math.cos(math.radians(LEVEL_MAX_TILT_DEG)):
                 up = pl[:3] * np.sign(pl[:3] @ up)
                 break
         h = X @ up
@@ -1548,6 +1548,26 @@ def scene_planes(points: np.ndarray, tol: float, *, max_planes: int = 8, min_inl
         extent = float(np.linalg.norm(x_hi - x_lo))
         heights = np.array([lo - 0.02 * extent, hi + 0.02 * extent])
     return ScenePlanes(np.array(planes, dtype=np.float64).reshape(-1, 4), up, heights)
+
+
+def lowest_level_plane(planes: np.ndarray, points: np.ndarray, up: np.ndarray,
+                       tol: float) -> Optional[tuple[np.ndarray, float]]:
+    """Of ``planes`` (P, 4) ``n . X + c = 0`` (world), the one within
+    :data:`LEVEL_MAX_TILT_DEG` of ``up`` with the fewest of the (N, 3) ``points`` more than
+    ``tol`` below it (the first level plane can be a table or a box top), as ``(n, c)``
+    with n pointing up; None when no plane is level."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    X = np.asarray(points, np.float64).reshape(-1, 3)
+    best = None
+    for row in np.asarray(planes, np.float64).reshape(-1, 4):
+        cos = float(row[:3] @ up)
+        if abs(cos) < math.cos(math.radians(LEVEL_MAX_TILT_DEG)):
+            continue
+        n, c = row[:3] * np.sign(cos), float(row[3]) * np.sign(cos)
+        below = float(np.mean(X @ n + c < -tol))
+        if best is None or below < best[0]:
+            best = (below, n, c)
+    return None if best is None else (best[1], best[2])
 
 
 def plane_support(planes: ScenePlanes, depth: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray,
@@ -1580,6 +1600,9 @@ def plane_depths(planes: np.ndarray, cam_from_world: np.ndarray, xv: np.ndarray,
     return out
 
 
+#: a plane within this many degrees of level counts as a floor or the ground (scene planes'
+#: up axis, view planes left to the scene planes, fusion's ground)
+LEVEL_MAX_TILT_DEG = 25.0
 #: the pose of the camera frame in itself: planes fitted in the camera frame
 _CAMERA = np.hstack([np.eye(3), np.zeros((3, 1))])
 #: planes (scene and view planes): inlier distance as a share of the median depth of the
@@ -1623,7 +1646,7 @@ def view_planes(swept: np.ndarray, xv: np.ndarray, yv: np.ndarray, max_planes: i
                           min_share=min_share, iterations=VIEW_PLANE_ITERATIONS).planes
     if up is not None and len(fitted):
         up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
-        fitted = fitted[np.abs(fitted[:, :3] @ up) <= math.cos(math.radians(25))]
+        fitted = fitted[np.abs(fitted[:, :3] @ up) <= math.cos(math.radians(LEVEL_MAX_TILT_DEG))]
     return fitted.reshape(-1, 4)
 
 

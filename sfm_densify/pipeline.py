@@ -29,7 +29,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
-import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -849,7 +848,7 @@ def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes
     are enough of them; ``up``: the cameras' up axis or None. Also returns the scene's
     :class:`~sfm_densify.fusion.GroundPlane` (SfM units; None without a ground plane)."""
     from .fusion import ground_plane
-    from .multiview import PLANE_TOL, scene_planes
+    from .multiview import PLANE_TOL, lowest_level_plane, scene_planes
 
     keep = ~np.isin(tracks.point_ids, np.fromiter(held, np.int64, len(held)))
     long = keep & (np.diff(tracks.point_start) >= 3)
@@ -858,22 +857,8 @@ def _scene_planes(tracks: TrackTable, held: set, median_depth: float, max_planes
     tol = PLANE_TOL * float(median_depth)
     planes = scene_planes(X, tol, max_planes=max_planes, up=up)
     logger.info("multi-view stage: %d scene plane(s) from %d SfM points", len(planes), len(X))
-    ground = None
-    if up is not None and len(planes):
-        # the ground: of the planes within 25 degrees of the cameras' up, the one with the
-        # fewest SfM points below it (the first such plane can be a table or a box top)
-        up = np.asarray(up, np.float64) / np.linalg.norm(up)
-        best = None
-        for row in planes.planes:
-            cos = float(row[:3] @ up)
-            if abs(cos) < math.cos(math.radians(25)):
-                continue
-            n, c = row[:3] * np.sign(cos), float(row[3]) * np.sign(cos)
-            below = float(np.mean(X @ n + c < -tol))
-            if best is None or below < best[0]:
-                best = (below, n, c)
-        if best is not None:
-            ground = ground_plane(X, best[1], best[2], tol)
+    level = lowest_level_plane(planes.planes, X, up, tol) if up is not None else None
+    ground = None if level is None else ground_plane(X, level[0], level[1], tol)
     return planes, ground
 
 
